@@ -1,0 +1,1 @@
+"""Workstation side: trained checkpoint -> ONNX with the model contract (`mac-export`)."""

@@ -1,0 +1,245 @@
+"""The model contract: the one JSON document every exported ONNX file carries.
+
+Export writes it (`ModelContract.to_json`, stored in the ONNX `metadata_props` under
+`CONTRACT_KEY`); the runtime reads it back with onnxruntime's model metadata
+(`contract_from_session`). Both go through this module, so the two sides cannot drift.
+Torch-free.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+CONTRACT_KEY = "mac.contract"
+CONTRACT_FORMAT = 1
+
+LAYOUTS = ("NTCHW", "NCTHW")  # N batch, T time, C channels, H, W
+MODES = ("window", "stream")
+CHANNEL_SETS = {"rgbd": ("r", "g", "b", "d"), "rgb": ("r", "g", "b")}
+
+
+class ContractError(ValueError):
+    """A contract that is missing, malformed or inconsistent. The message names the field."""
+
+
+@dataclass(frozen=True)
+class ArchSpec:
+    name: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """The network input and how a camera frame becomes it.
+
+    RGB: value * `rgb_scale` (uint8 -> [0, 1] by default).
+    Depth (channel "d"): metres, clipped to `depth_clip_m` = (near, far), then mapped
+    linearly to [0, 1]: (clip(d) - near) / (far - near).
+    Frames are resized to `height` x `width` (cv2.INTER_AREA) when the source differs.
+    """
+
+    name: str
+    layout: str  # one of LAYOUTS
+    seq_len: int  # T time-steps in the window (1 for a stream-mode frame input)
+    channels: tuple[str, ...]  # e.g. ("r", "g", "b", "d")
+    height: int
+    width: int
+    dtype: str = "float32"
+    rgb_scale: float = 1.0 / 255.0
+    depth_unit: str = "m"
+    depth_clip_m: tuple[float, float] = (0.0, 10.0)
+
+    @property
+    def uses_depth(self) -> bool:
+        return "d" in self.channels
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Input shape at batch 1."""
+        channels = len(self.channels)
+        if self.layout == "NTCHW":
+            return (1, self.seq_len, channels, self.height, self.width)
+        return (1, channels, self.seq_len, self.height, self.width)
+
+
+@dataclass(frozen=True)
+class StateSpec:
+    """One state tensor of a stream-mode model: fed as `input`, read back as `output`."""
+
+    input: str
+    output: str
+    shape: tuple[int, ...]
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """Steering and throttle: two columns of one output tensor, shape (N, 2) by default."""
+
+    tensor: str = "controls"
+    steering_index: int = 0
+    throttle_index: int = 1
+    steering_range: tuple[float, float] = (-1.0, 1.0)
+    throttle_range: tuple[float, float] = (-1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    arch: ArchSpec
+    input: InputSpec
+    outputs: OutputSpec = field(default_factory=OutputSpec)
+    mode: str = "window"  # one of MODES
+    # Stream mode: state tensors carried tick to tick, and how many frames must have been
+    # seen before the output is the trained function (receptive field); window mode: T.
+    states: tuple[StateSpec, ...] = ()
+    warmup_frames: int = 0
+    provenance: dict[str, Any] = field(default_factory=dict)
+    format: int = CONTRACT_FORMAT
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    # --- serialisation -------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, document: dict[str, Any]) -> ModelContract:
+        if not isinstance(document, dict):
+            raise ContractError("contract: expected a JSON object")
+        version = document.get("format")
+        if version != CONTRACT_FORMAT:
+            raise ContractError(
+                f"contract field 'format': version {version!r} is not supported "
+                f"(this runtime reads {CONTRACT_FORMAT}); re-export the model"
+            )
+        try:
+            arch = ArchSpec(**_require(document, "arch", dict))
+            raw_input = dict(_require(document, "input", dict))
+            raw_input["channels"] = tuple(raw_input.get("channels", ()))
+            raw_input["depth_clip_m"] = tuple(raw_input.get("depth_clip_m", (0.0, 10.0)))
+            input_spec = InputSpec(**raw_input)
+            raw_outputs = dict(document.get("outputs") or {})
+            for key in ("steering_range", "throttle_range"):
+                if key in raw_outputs:
+                    raw_outputs[key] = tuple(raw_outputs[key])
+            outputs = OutputSpec(**raw_outputs)
+            states = tuple(
+                StateSpec(**{**state, "shape": tuple(state["shape"])})
+                for state in document.get("states") or ()
+            )
+        except TypeError as error:
+            # dataclass constructors name the unexpected/missing field in the message
+            raise ContractError(f"contract: {error}") from None
+        except KeyError as error:
+            raise ContractError(f"contract: missing field {error}") from None
+        return cls(
+            arch=arch,
+            input=input_spec,
+            outputs=outputs,
+            mode=document.get("mode", "window"),
+            states=states,
+            warmup_frames=int(document.get("warmup_frames", 0)),
+            provenance=dict(document.get("provenance") or {}),
+            format=version,
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> ModelContract:
+        try:
+            document = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ContractError(f"contract: not valid JSON ({error})") from None
+        return cls.from_dict(document)
+
+
+def _require(document: dict[str, Any], key: str, kind: type) -> Any:
+    if key not in document:
+        raise ContractError(f"contract: missing field '{key}'")
+    value = document[key]
+    if not isinstance(value, kind):
+        raise ContractError(f"contract field '{key}': expected {kind.__name__}")
+    return value
+
+
+def validate(contract: ModelContract) -> None:
+    """Check the contract is self-consistent. Raises ContractError naming the field."""
+    spec = contract.input
+    if spec.layout not in LAYOUTS:
+        raise ContractError(f"contract field 'input.layout': {spec.layout!r} not in {LAYOUTS}")
+    if contract.mode not in MODES:
+        raise ContractError(f"contract field 'mode': {contract.mode!r} not in {MODES}")
+    if spec.seq_len < 1:
+        raise ContractError("contract field 'input.seq_len': must be >= 1")
+    if spec.height < 1 or spec.width < 1:
+        raise ContractError("contract field 'input.height/width': must be >= 1")
+    if not spec.channels or any(channel not in "rgbd" for channel in spec.channels):
+        raise ContractError(
+            f"contract field 'input.channels': {spec.channels!r}; use letters r, g, b, d"
+        )
+    if spec.dtype != "float32":
+        raise ContractError(f"contract field 'input.dtype': {spec.dtype!r}; only float32")
+    near, far = spec.depth_clip_m
+    if not far > near >= 0.0:
+        raise ContractError("contract field 'input.depth_clip_m': need 0 <= near < far")
+    if contract.mode == "stream" and not contract.states:
+        raise ContractError("contract field 'states': a stream-mode model needs state tensors")
+    if contract.mode == "window" and contract.states:
+        raise ContractError("contract field 'states': a window-mode model has no state tensors")
+
+
+def make_input_spec(
+    layout: str,
+    seq_len: int,
+    channels: str = "rgbd",
+    height: int = 120,
+    width: int = 160,
+    name: str = "frames",
+    depth_clip_m: tuple[float, float] = (0.0, 10.0),
+) -> InputSpec:
+    """Build an InputSpec from the names users type (`rgbd` / `rgb`)."""
+    if channels not in CHANNEL_SETS:
+        raise ContractError(f"channels {channels!r}: use one of {sorted(CHANNEL_SETS)}")
+    return InputSpec(
+        name=name,
+        layout=layout,
+        seq_len=seq_len,
+        channels=CHANNEL_SETS[channels],
+        height=height,
+        width=width,
+        depth_clip_m=depth_clip_m,
+    )
+
+
+def contract_from_metadata(metadata: dict[str, str], source: str = "model") -> ModelContract:
+    """Read the contract out of an ONNX model's custom metadata map."""
+    if CONTRACT_KEY not in metadata:
+        raise ContractError(
+            f"{source}: no '{CONTRACT_KEY}' metadata; export it with mac-export, "
+            "or give every contract field on the command line"
+        )
+    try:
+        return ModelContract.from_json(metadata[CONTRACT_KEY])
+    except ContractError as error:
+        raise ContractError(f"{source}: {error}") from None
+
+
+def contract_from_session(session: Any, source: str = "model") -> ModelContract:
+    """Read the contract from an onnxruntime InferenceSession."""
+    metadata = session.get_modelmeta().custom_metadata_map
+    return contract_from_metadata(dict(metadata), source)
+
+
+def read_contract(path: str | Path) -> ModelContract:
+    """Open an ONNX file with onnxruntime (CPU) and return its contract."""
+    from mac_runtime.onnx_session import create_session
+
+    path = Path(path)
+    session = create_session(path, threads=1)
+    return contract_from_session(session, str(path))

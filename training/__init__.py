@@ -1,0 +1,1 @@
+"""Workstation side: the pilot architectures and behaviour-cloning training (torch)."""
