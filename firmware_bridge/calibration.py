@@ -69,11 +69,18 @@ class ChannelCalibration:
             or self.high_us < self.centre_us < self.low_us
         ):
             raise CalibrationError(
-                f"{where}: the centre ({self.centre_us} us) must lie strictly between the end "
-                f"points ({self.low_us} us, {self.high_us} us)"
+                f"{where}.centre_us: {self.centre_us} us must lie strictly between the end "
+                f"points .low_us ({self.low_us} us) and .high_us ({self.high_us} us)"
             )
         if not 40.0 <= self.frequency_hz <= 400.0:
             raise CalibrationError(f"{where}.frequency_hz: {self.frequency_hz} outside 40-400 Hz")
+        period_us = 1e6 / self.frequency_hz
+        longest = max(self.low_us, self.high_us)
+        if longest >= period_us:
+            raise CalibrationError(
+                f"{where}.frequency_hz: at {self.frequency_hz} Hz a frame lasts {period_us:.0f} "
+                f"us, too short for the {longest} us pulse; lower the frequency"
+            )
         if not isinstance(self.inverted, bool):
             raise CalibrationError(f"{where}.inverted: expected true or false")
         if not 0.0 <= self.dead_band < 1.0:
@@ -123,8 +130,8 @@ class Calibration:
     throttle: ChannelCalibration = field(default_factory=lambda: DEFAULT_THROTTLE)
 
     def validate(self, where: str = "calibration") -> None:
-        self.steering.validate(f"{where}: [steering]")
-        self.throttle.validate(f"{where}: [throttle]")
+        for name in ("steering", "throttle"):
+            _validate_named(getattr(self, name), name, where)
 
     def steering_us(self, steering: float) -> int:
         return pulse_us(steering, self.steering)
@@ -175,18 +182,22 @@ class Calibration:
                 if not isinstance(values[key], (int, float)) or isinstance(values[key], bool):
                     raise CalibrationError(f"{where}: [{name}].{key}: expected a number")
             channel = ChannelCalibration(**values)
-            # Report the TOML field names users wrote, not the internal ones.
-            try:
-                channel.validate(f"{where}: [{name}]")
-            except CalibrationError as error:
-                message = str(error)
-                for toml_name, attribute in (
-                    (low, "low_us"), (centre, "centre_us"), (high, "high_us")
-                ):
-                    message = message.replace(f".{attribute}", f".{toml_name}")
-                raise CalibrationError(message) from None
+            _validate_named(channel, name, where)
             channels[name] = channel
         return cls(**channels)
+
+
+def _validate_named(channel: ChannelCalibration, name: str, where: str) -> None:
+    """Validate, reporting the TOML field names users write, not the internal ones."""
+    try:
+        channel.validate(f"{where}: [{name}]")
+    except CalibrationError as error:
+        message = str(error)
+        for toml_name, attribute in zip(
+            _END_NAMES[name], ("low_us", "centre_us", "high_us"), strict=True
+        ):
+            message = message.replace(f".{attribute}", f".{toml_name}")
+        raise CalibrationError(message) from None
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -205,6 +216,7 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
             stream.write(calibration.to_toml())
             stream.flush()
             os.fsync(stream.fileno())
+        os.chmod(temporary, 0o644)  # mkstemp makes it owner-only; a config file is readable
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

@@ -1,0 +1,297 @@
+"""The control loop's own cost and timing, per pilot architecture.
+
+    .venv/bin/python benchmarks/loop.py [--arch rnn_lstm rnn_gru cnn3d cnn3d_res cnn3d:20]
+        [--ticks 10000] [--wall-ticks 2000] [--wall-arch rnn_lstm]
+        [--reference-ticks 400] [--work DIR] [--json out.json]
+
+Per architecture (untrained weights from `mac-export --arch NAME --untrained`, RGB-D
+120x160; `NAME:T` for another window length):
+
+- lockstep: `--ticks` ticks on a virtual clock, replay source (preloaded, looping), null
+  bridge, no telemetry: loop overhead per tick (everything outside the pilot's inference)
+  p50/p99/max against the 0.3 ms goal, and inference time for scale; then 1,000 ticks with
+  tub telemetry, since writing the record is part of a real tick;
+- allocations: 500 lockstep ticks under tracemalloc: bytes the Python heap keeps per tick
+  (retained) and the largest transient allocation inside one tick;
+- start-up: `mac-run` as a child process for 20 ticks: peak RSS with the model loaded and
+  the time from process start to the first command;
+
+and once, for `--wall-arch`: `--wall-ticks` ticks on the wall clock at 20 Hz: drift (slope
+of the emit times against the tick number, vs the nominal period), emit lateness, wake-up
+lateness, skipped ticks; side by side with DonkeyCar's relative sleep (`sleep(period -
+elapsed)` after each loop) doing the same work for `--reference-ticks` ticks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from firmware_bridge.bridge import NullBridge  # noqa: E402
+from mac_runtime.clock import VirtualClock, WallClock  # noqa: E402
+from mac_runtime.governor import SafetyLimits  # noqa: E402
+from mac_runtime.loop import ControlLoop, LoopConfig  # noqa: E402
+from mac_runtime.messages import RgbdFrame  # noqa: E402
+from mac_runtime.policy import load_pilot  # noqa: E402
+from mac_runtime.replay import ReplaySource  # noqa: E402
+from mac_runtime.telemetry import MemoryTelemetry, Telemetry, TickRecord, TubTelemetry  # noqa: E402
+from mac_runtime.tub import DEPTH_KEY, IMAGE_KEY, TubWriter  # noqa: E402
+
+OVERHEAD_GOAL_MS = 0.3  # issue #3: loop overhead p99 <= 0.3 ms
+DEFAULT_ARCHS = ["rnn_lstm", "rnn_gru", "cnn3d", "cnn3d_res"]
+TUB_FRAMES = 100
+
+
+def export_model(arch: str, work: Path) -> Path:
+    name, _, seq_len = arch.partition(":")
+    path = work / f"{name}_T{seq_len or 'default'}.onnx"
+    if not path.exists():
+        command = [
+            sys.executable,
+            "-m",
+            "export.cli",
+            "--arch",
+            name,
+            "--untrained",
+            "-o",
+            str(path),
+            "--windows",
+            "1",
+        ]
+        if seq_len:
+            command += ["--seq-len", seq_len]
+        subprocess.run(command, cwd=ROOT, check=True, capture_output=True, text=True)
+    return path
+
+
+def write_tub(path: Path, frames: int = TUB_FRAMES) -> Path:
+    if (path / "manifest.json").exists():
+        return path
+    rng = np.random.default_rng(0)
+    rows = np.linspace(0.0, 1.0, 120, dtype=np.float32)[:, None]
+    with TubWriter(path, [IMAGE_KEY, DEPTH_KEY], ["image_array", "depth_array"]) as writer:
+        for index in range(frames):
+            shade = (rows * 200 + 20 * np.sin(index / 5.0)).clip(0, 255)
+            rgb = np.repeat(shade[:, :, None], 160, axis=1).repeat(3, axis=2)
+            rgb = (rgb + rng.integers(0, 20, rgb.shape)).clip(0, 255).astype(np.uint8)
+            depth = np.broadcast_to(0.5 + 4.0 * rows, (120, 160)).astype(np.float32)
+            writer.write({IMAGE_KEY: rgb, DEPTH_KEY: depth})
+    return path
+
+
+def make_loop(model: Path, tub: Path, clock, telemetry: Telemetry | None = None) -> ControlLoop:
+    pilot = load_pilot(model)
+    source = ReplaySource(f"replay:{tub}?loop=true&preload=true", clock)
+    bridge = NullBridge("null://", clock)
+    return ControlLoop(LoopConfig(), pilot, source, bridge, clock, SafetyLimits(), telemetry)
+
+
+class AllocationProbe(Telemetry):
+    """Called once per tick: the tracemalloc peak since the previous tick, then reset."""
+
+    def __init__(self) -> None:
+        self.transient: list[int] = []
+        self.current: list[int] = []
+
+    def record(self, record: TickRecord, frame: RgbdFrame | None) -> None:
+        current, peak = tracemalloc.get_traced_memory()
+        if self.current:
+            self.transient.append(peak - self.current[-1])
+        self.current.append(current)
+        tracemalloc.reset_peak()
+
+
+def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
+    summary = make_loop(model, tub, VirtualClock()).run(ticks=ticks)
+    results: dict[str, Any] = {
+        "ticks": ticks,
+        "overhead_ms": summary.overhead_ms.to_dict(),
+        "infer_ms": summary.infer_ms.to_dict(),
+    }
+    telemetry_path = Path(tempfile.mkdtemp(dir=work, prefix="telemetry_"))
+    with TubTelemetry(telemetry_path / "tub") as telemetry:
+        with_tub = make_loop(model, tub, VirtualClock(), telemetry).run(ticks=1_000)
+    results["overhead_with_telemetry_ms"] = with_tub.overhead_ms.to_dict()
+    results["telemetry_ms"] = with_tub.telemetry_ms.to_dict()
+    probe = AllocationProbe()
+    loop = make_loop(model, tub, VirtualClock(), probe)
+    loop.run(ticks=50)  # warm every code path first
+    probe.transient.clear()
+    probe.current.clear()
+    tracemalloc.start()
+    try:
+        loop.run(ticks=500)
+    finally:
+        tracemalloc.stop()
+    steady = probe.current[50:]  # after the first ticks settle
+    results["retained_bytes_per_tick"] = round((steady[-1] - steady[0]) / (len(steady) - 1), 1)
+    results["transient_bytes_per_tick"] = {
+        "p50": int(np.percentile(probe.transient, 50)),
+        "max": int(np.max(probe.transient)),
+    }
+    return results
+
+
+def start_up(model: Path, tub: Path, work: Path) -> dict[str, Any]:
+    summary_path = work / "startup_summary.json"
+    started_ns = time.monotonic_ns()
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mac_runtime.cli",
+            "--model",
+            str(model),
+            "--source",
+            f"replay:{tub}",
+            "--bridge",
+            "null://",
+            "--ticks",
+            "20",
+            "--summary",
+            str(summary_path),
+            "--quiet",
+        ],
+        cwd=ROOT,
+    )
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    if process.returncode != 0:
+        raise RuntimeError(f"mac-run failed for {model}")
+    summary = json.loads(summary_path.read_text())
+    return {
+        "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),  # Linux: kilobytes
+        "first_command_s": round((summary["first_emit_ns"] - started_ns) / 1e9, 3),
+    }
+
+
+def wall_clock(model: Path, tub: Path, ticks: int) -> dict[str, Any]:
+    clock = WallClock(spin_ns=1_000_000)
+    telemetry = MemoryTelemetry()
+    summary = make_loop(model, tub, clock, telemetry).run(ticks=ticks)
+    records = [r for r in telemetry.records[:-1] if r.command.reason.value != "shutdown"]
+    tick_numbers = np.array([r.tick for r in records], dtype=np.float64)
+    emits = np.array([r.emit_ns for r in records], dtype=np.float64)
+    slope, _ = np.polyfit(tick_numbers, emits, 1)
+    period = LoopConfig().period_ns
+    deadlines = np.array([r.deadline_ns for r in records], dtype=np.float64)
+    return {
+        "ticks": ticks,
+        "drift_ppm": round((slope - period) / period * 1e6, 3),
+        "last_tick_late_ms": round((emits[-1] - deadlines[-1]) / 1e6, 3),
+        "emit_lateness_us": summary.emit_lateness_us.to_dict(),
+        "wake_lateness_us": summary.wake_lateness_us.to_dict(),
+        "skipped_ticks": summary.skipped_ticks,
+        "deadline_misses": summary.deadline_misses,
+        "infer_ms": summary.infer_ms.to_dict(),
+    }
+
+
+def relative_sleep_reference(model: Path, tub: Path, ticks: int) -> dict[str, Any]:
+    """DonkeyCar's loop: do the work, then sleep(period - elapsed) on time.time()."""
+    pilot = load_pilot(model)
+    clock = WallClock()
+    source = ReplaySource(f"replay:{tub}?loop=true&preload=true", clock)
+    source.open()
+    period_s = 1.0 / 20.0
+    starts = []
+    for _ in range(ticks):
+        started = time.time()
+        starts.append(time.monotonic_ns())
+        frame = source.latest()
+        pilot.push(frame)
+        if pilot.ready:
+            pilot.infer()
+        elapsed = time.time() - started
+        if elapsed < period_s:
+            time.sleep(period_s - elapsed)
+    source.close()
+    starts_array = np.array(starts, dtype=np.float64)
+    slope, _ = np.polyfit(np.arange(ticks, dtype=np.float64), starts_array, 1)
+    period = period_s * 1e9
+    behind_ms = (starts_array[-1] - starts_array[0] - (ticks - 1) * period) / 1e6
+    return {
+        "ticks": ticks,
+        "drift_ppm": round((slope - period) / period * 1e6, 3),
+        "behind_after_run_ms": round(behind_ms, 3),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--arch", nargs="+", default=DEFAULT_ARCHS)
+    parser.add_argument("--ticks", type=int, default=10_000)
+    parser.add_argument("--wall-ticks", type=int, default=2_000)
+    parser.add_argument("--wall-arch", default="rnn_lstm")
+    parser.add_argument("--reference-ticks", type=int, default=400)
+    parser.add_argument("--work", type=Path, help="folder for models and the tub (kept)")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="mac_loop_bench_"))
+    work.mkdir(parents=True, exist_ok=True)
+    tub = write_tub(work / "replay_tub")
+    results: dict[str, Any] = {"architectures": {}}
+    for arch in tqdm(args.arch, desc="architectures", unit="arch"):
+        model = export_model(arch, work)
+        entry = lockstep(model, tub, args.ticks, work)
+        entry.update(start_up(model, tub, work))
+        results["architectures"][arch] = entry
+    wall_model = export_model(args.wall_arch, work)
+    results["wall_clock"] = {"arch": args.wall_arch, **wall_clock(wall_model, tub, args.wall_ticks)}
+    results["relative_sleep_reference"] = relative_sleep_reference(
+        wall_model, tub, args.reference_ticks
+    )
+
+    print(f"\nlockstep, {args.ticks} ticks per architecture (virtual clock, replay, null bridge)")
+    print(
+        f"{'arch':<12} {'infer p50':>9} {'overhead p50':>12} {'p99':>7} {'max':>7} "
+        f"{'p99/goal':>8} {'+tub p99':>8} {'kept B/tick':>11} {'transient kB':>12} "
+        f"{'RSS MB':>7} {'1st cmd s':>9}"
+    )
+    for arch, entry in results["architectures"].items():
+        overhead = entry["overhead_ms"]
+        print(
+            f"{arch:<12} {entry['infer_ms']['p50']:>9.3f} {overhead['p50']:>12.4f} "
+            f"{overhead['p99']:>7.4f} {overhead['max']:>7.3f} "
+            f"{overhead['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
+            f"{entry['overhead_with_telemetry_ms']['p99']:>8.3f} "
+            f"{entry['retained_bytes_per_tick']:>11.1f} "
+            f"{entry['transient_bytes_per_tick']['max'] / 1024:>12.1f} "
+            f"{entry['peak_rss_mb']:>7.1f} {entry['first_command_s']:>9.3f}"
+        )
+    wall = results["wall_clock"]
+    reference = results["relative_sleep_reference"]
+    ratio = abs(wall["drift_ppm"]) / max(abs(reference["drift_ppm"]), 1e-9)
+    print(
+        f"\nwall clock, {wall['ticks']} ticks at 20 Hz ({wall['arch']}): drift "
+        f"{wall['drift_ppm']} ppm, last tick emitted {wall['last_tick_late_ms']} ms after its "
+        f"deadline; emit lateness p50 {wall['emit_lateness_us']['p50']} us, p99 "
+        f"{wall['emit_lateness_us']['p99']} us, max {wall['emit_lateness_us']['max']} us; "
+        f"skipped {wall['skipped_ticks']}, deadline misses {wall['deadline_misses']}"
+    )
+    print(
+        f"relative sleep (DonkeyCar), {reference['ticks']} ticks: drift "
+        f"{reference['drift_ppm']} ppm, {reference['behind_after_run_ms']} ms behind schedule; "
+        f"absolute deadlines drift {ratio:.4f}x as much"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

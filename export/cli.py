@@ -1,0 +1,260 @@
+"""`mac-export`: a trained checkpoint (or an untrained architecture) -> ONNX for the car.
+
+    mac-export model.pt [-o model.onnx] [--opset N] [--atol 1e-4] [--dynamic-batch]
+               [--sample-data TUB] [--trust-pickle]
+    mac-export --arch NAME [--seq-len T] [--channels rgbd|rgb] --untrained -o probe.onnx
+
+Every problem with the input is one line `error: ...` on stderr and exit status 2, and no
+output file is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from export.onnx_export import (
+    DEFAULT_ATOL,
+    DEFAULT_OPSET,
+    DEFAULT_RANDOM_WINDOWS,
+    ExportResult,
+    export_onnx,
+    file_sha256,
+    sample_windows_from_tub,
+)
+from mac_runtime.contract import CHANNEL_SETS, ContractError, ModelContract
+from mac_runtime.errors import UserError, cli_errors
+from training.architectures import (
+    ARCHITECTURES,
+    arch_info,
+    build_model,
+    count_macs,
+    count_parameters,
+    input_shape,
+)
+from training.checkpoint import (
+    CheckpointError,
+    build_from_checkpoint,
+    contract_draft,
+    load_checkpoint,
+)
+
+# The TorchScript exporter covers opsets 7..20 in torch 2.x; below 9 LSTM export is incomplete.
+MIN_OPSET, MAX_OPSET = 9, 20
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad usage as a UserError (one line, exit 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UserError(f"{message} (see mac-export --help)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="mac-export",
+        description="Export a trained pilot checkpoint (or an untrained architecture) to ONNX "
+        "with the model contract, after checking onnxruntime agrees with torch.",
+    )
+    parser.add_argument("checkpoint", nargs="?", type=Path, help="model.pt from training")
+    parser.add_argument(
+        "-o", "--output", type=Path, help="ONNX file to write (default: beside the checkpoint)"
+    )
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset")
+    parser.add_argument(
+        "--atol", type=float, default=DEFAULT_ATOL, help="largest |torch - onnxruntime| allowed"
+    )
+    parser.add_argument(
+        "--dynamic-batch", action="store_true", help="leave the batch dimension open (default 1)"
+    )
+    parser.add_argument(
+        "--sample-data", type=Path, metavar="TUB", help="also check parity on real frames"
+    )
+    parser.add_argument(
+        "--windows", type=int, default=DEFAULT_RANDOM_WINDOWS, help="random windows to check"
+    )
+    parser.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="accept a whole pickled nn.Module (runs code from the file)",
+    )
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads for timing")
+    parser.add_argument(
+        "--latency-runs", type=int, default=20, help="timed onnxruntime runs for the summary"
+    )
+    untrained = parser.add_argument_group("untrained probe (check latency before training)")
+    untrained.add_argument("--arch", help=f"one of {', '.join(ARCHITECTURES)}")
+    untrained.add_argument("--untrained", action="store_true", help="random initial weights")
+    untrained.add_argument("--seq-len", type=int, help="frames per window (default: the arch's)")
+    untrained.add_argument("--channels", choices=sorted(CHANNEL_SETS), default=None)
+    untrained.add_argument("--height", type=int, default=None, help="frame height (120)")
+    untrained.add_argument("--width", type=int, default=None, help="frame width (160)")
+    untrained.add_argument("--seed", type=int, default=0, help="initialisation seed")
+    return parser
+
+
+def _check_options(options: argparse.Namespace) -> None:
+    probe_only = {
+        "--seq-len": options.seq_len,
+        "--channels": options.channels,
+        "--height": options.height,
+        "--width": options.width,
+    }
+    if options.checkpoint is not None:
+        if options.arch or options.untrained:
+            raise UserError("give either a checkpoint or --arch NAME --untrained, not both")
+        given = [flag for flag, value in probe_only.items() if value is not None]
+        if given:
+            raise UserError(
+                f"{given[0]} applies to --untrained only; a checkpoint fixes the input shape"
+            )
+    elif options.arch is None and not options.untrained:
+        raise UserError("give a checkpoint (model.pt), or --arch NAME --untrained")
+    elif options.arch is None:
+        raise UserError(f"--untrained needs --arch NAME ({', '.join(ARCHITECTURES)})")
+    elif not options.untrained:
+        raise UserError(
+            "--arch exports random weights only with --untrained; "
+            "a trained network comes from its checkpoint"
+        )
+    if not MIN_OPSET <= options.opset <= MAX_OPSET:
+        raise UserError(f"--opset {options.opset}: use {MIN_OPSET}..{MAX_OPSET}")
+    if not options.atol >= 0.0:
+        raise UserError(f"--atol {options.atol}: must be >= 0")
+    if options.windows < 1:
+        raise UserError(f"--windows {options.windows}: must be >= 1")
+    if options.latency_runs < 1:
+        raise UserError(f"--latency-runs {options.latency_runs}: must be >= 1")
+    if options.threads < 1:
+        raise UserError(f"--threads {options.threads}: must be >= 1")
+
+
+def _from_checkpoint(
+    options: argparse.Namespace,
+) -> tuple[torch.nn.Module, ModelContract, dict[str, Any], Path, str]:
+    path: Path = options.checkpoint
+    checkpoint = load_checkpoint(path, trust_pickle=options.trust_pickle)
+    try:
+        model = build_from_checkpoint(checkpoint)
+    except UserError as error:  # CheckpointError and unknown arch / kwargs alike
+        raise CheckpointError(f"{path}: {error}") from None
+    try:
+        draft = ModelContract.from_dict(checkpoint.contract)
+    except ContractError as error:
+        raise CheckpointError(f"{path}: checkpoint contract: {error}") from None
+    kwargs = model.arch_kwargs
+    expected_shape = input_shape(checkpoint.arch, kwargs)
+    if draft.arch.name != checkpoint.arch:
+        raise CheckpointError(
+            f"{path}: contract names architecture {draft.arch.name!r} "
+            f"but the checkpoint holds {checkpoint.arch!r}"
+        )
+    if draft.input.layout != arch_info(checkpoint.arch).layout or draft.input.shape != (
+        expected_shape
+    ):
+        raise CheckpointError(
+            f"{path}: contract input {draft.input.layout} {draft.input.shape} does not match "
+            f"the network's {arch_info(checkpoint.arch).layout} {expected_shape}"
+        )
+    # The exported contract carries the complete kwargs that rebuild this network.
+    contract = ModelContract.from_dict(
+        {**draft.to_dict(), "arch": {"name": checkpoint.arch, "kwargs": kwargs}}
+    )
+    training = checkpoint.training
+    provenance = {
+        "source": path.name,
+        "checkpoint_sha256": file_sha256(path),
+        "dataset_id": training.get("dataset_id", training.get("dataset")),
+        "trained": True,
+    }
+    output = options.output if options.output is not None else path.with_suffix(".onnx")
+    if output.resolve() == path.resolve():
+        raise UserError(f"{output}: is the checkpoint itself; give another -o path")
+    return model, contract, provenance, output, str(path)
+
+
+def _untrained(
+    options: argparse.Namespace,
+) -> tuple[torch.nn.Module, ModelContract, dict[str, Any], Path, str]:
+    info = arch_info(options.arch)
+    channels = options.channels or "rgbd"
+    torch.manual_seed(options.seed)  # the same probe for the same seed
+    model = build_model(
+        info.name,
+        seq_len=options.seq_len,
+        channels=len(CHANNEL_SETS[channels]),
+        height=options.height if options.height is not None else 120,
+        width=options.width if options.width is not None else 160,
+    ).eval()
+    contract = ModelContract.from_dict(contract_draft(info.name, model.arch_kwargs, channels))
+    provenance = {
+        "source": "untrained",
+        "checkpoint_sha256": None,
+        "dataset_id": None,
+        "trained": False,
+        "seed": options.seed,
+    }
+    output = options.output if options.output is not None else Path(f"{info.name}.onnx")
+    return model, contract, provenance, output, f"untrained {info.name}"
+
+
+def _summary(result: ExportResult, atol: float) -> str:
+    contract = result.contract
+    spec = contract.input
+    kwargs = contract.arch.kwargs
+    megabytes = result.file_bytes / 1e6
+    source = contract.provenance.get("source")
+    lines = [
+        f"wrote       {result.path}  ({megabytes:.2f} MB, from {source})",
+        f"arch        {contract.arch.name}  seq_len {kwargs['seq_len']}, "
+        f"channels {''.join(spec.channels)}",
+        f"input       {spec.name} float32 {spec.shape} {spec.layout}",
+        f"params      {result.parameters:,}",
+        f"MACs        {result.macs / 1e6:,.1f} M per window",
+        f"parity      max |diff| {result.parity_max_abs_diff:.2e} over "
+        f"{result.parity_windows} windows (atol {atol:g})",
+        f"latency     median {result.latency_ms:.2f} ms (onnxruntime, "
+        f"{result.latency_threads} thread{'s' if result.latency_threads > 1 else ''}, batch 1)",
+    ]
+    return "\n".join(lines)
+
+
+@cli_errors
+def main(argv: Sequence[str] | None = None) -> int:
+    options = _parser().parse_args(argv)
+    _check_options(options)
+    if options.checkpoint is not None:
+        model, contract, provenance, output, source = _from_checkpoint(options)
+    else:
+        model, contract, provenance, output, source = _untrained(options)
+    sample = ()
+    if options.sample_data is not None:
+        sample = sample_windows_from_tub(options.sample_data, contract.input)
+    shape = contract.input.shape
+    result = export_onnx(
+        model,
+        contract,
+        output,
+        parameters=count_parameters(model),
+        macs=count_macs(model, shape),
+        opset=options.opset,
+        atol=options.atol,
+        dynamic_batch=options.dynamic_batch,
+        sample_windows=sample,
+        random_window_count=options.windows,
+        provenance=provenance,
+        latency_threads=options.threads,
+        latency_runs=options.latency_runs,
+        source=source,
+    )
+    print(_summary(result, options.atol))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,446 @@
+"""Host side of the serial PWM link: `serial://`, `loop://` and `socket://` (pyserial).
+
+    serial:///dev/ttyACM0?baud=115200     a USB serial board (115200 baud if not given)
+    serial:///dev/serial/by-id/usb-...    names that survive re-plugging are best
+    loop://                               pyserial's loopback (reads back what is sent)
+    socket://HOST:PORT                    raw TCP, e.g. a board behind ser2net
+
+Pass `port=` an already open pyserial-like object (write / read / in_waiting / close, and
+`open()` for reconnecting) to skip the URL; the URL is then only a label. The SIL harness
+and the tests use that with `firmware_bridge.emulator.EmulatedSerialPort` to drive the
+firmware emulator in lockstep on one virtual clock.
+
+Each `send()` maps the command to pulse widths through the calibration, writes one COMMAND
+frame (docs/protocol.md) and reads whatever the board has sent, without blocking. When the
+device disappears, `send()` and `health()` retry opening it on the bridge's clock; once it is
+back, CONFIG and a neutral COMMAND go first. `health()` counters add both directions: frames
+the board accepted plus STATUS/PONG frames the host accepted, CRC errors and sequence gaps
+seen by either end (the board's counters are carried across its reboots).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+from urllib.parse import parse_qsl, urlsplit
+
+import serial
+
+from firmware_bridge import protocol
+from firmware_bridge.bridge import BridgeError, MotorBridge
+from firmware_bridge.calibration import Calibration
+from mac_runtime.clock import Clock
+from mac_runtime.messages import BridgeHealth, Command, Reason
+
+DEFAULT_BAUD = 115200
+PING_INTERVAL_S = 1.0
+RECONNECT_INTERVAL_S = 0.25
+# A board that has not been heard for max(10 STATUS periods, 1 s) is lost: the rule panda
+# uses for its heartbeat (REFERENCE.md, safety anchors).
+LOST_AFTER_PERIODS = 10
+LOST_AFTER_MIN_S = 1.0
+# Bound on one blocked write (a stalled USB device): the loop must keep its deadline.
+WRITE_TIMEOUT_S = 0.01
+READ_CHUNK = 4096
+
+_LINK_ERRORS = (serial.SerialException, OSError, ValueError)
+
+
+class SerialLike(Protocol):
+    """What the bridge needs of a port; pyserial's Serial and EmulatedSerialPort fit."""
+
+    is_open: bool
+
+    def write(self, data: bytes) -> int | None: ...
+
+    def read(self, size: int = 1) -> bytes: ...
+
+    @property
+    def in_waiting(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class HostCounters:
+    """What the host side has seen of the link (the board's own counters are in STATUS)."""
+
+    frames_sent: int
+    write_errors: int
+    received: protocol.DecoderCounters
+    status_gaps: int
+    unexpected_frames: int  # decoded frames of a host-to-board type (e.g. loop:// echo)
+    reconnects: int
+    board_reboots: int
+
+
+def board_config(
+    calibration: Calibration,
+    watchdog_ms: int = 100,
+    status_period_ms: int = 20,
+    estop_active_high: bool = False,
+) -> protocol.Config:
+    """The CONFIG for a calibration: min/max are its end points, neutral its centre."""
+    steering, throttle = calibration.steering, calibration.throttle
+    if steering.frequency_hz != throttle.frequency_hz:
+        raise BridgeError(
+            f"calibration: steering frequency_hz {steering.frequency_hz} differs from throttle "
+            f"frequency_hz {throttle.frequency_hz}; the board drives both channels from one "
+            "timer, so set them equal"
+        )
+    config = protocol.Config(
+        steering_min_us=min(steering.low_us, steering.high_us),
+        steering_neutral_us=steering.centre_us,
+        steering_max_us=max(steering.low_us, steering.high_us),
+        throttle_min_us=min(throttle.low_us, throttle.high_us),
+        throttle_neutral_us=throttle.centre_us,
+        throttle_max_us=max(throttle.low_us, throttle.high_us),
+        frame_rate_centihz=round(steering.frequency_hz * 100),
+        watchdog_ms=watchdog_ms,
+        status_period_ms=status_period_ms,
+        estop_active_high=estop_active_high,
+    )
+    problem = config.problem()
+    if problem is not None:
+        raise BridgeError(f"board configuration from the calibration is invalid: {problem}")
+    return config
+
+
+def _serial_target(url: str) -> tuple[str, int]:
+    """(pyserial URL or device path, baud rate) for one of our URLs."""
+    parts = urlsplit(url)
+    options = dict(parse_qsl(parts.query, keep_blank_values=True))
+    baud_text = options.pop("baud", str(DEFAULT_BAUD))
+    try:
+        baudrate = int(baud_text)
+        if baudrate <= 0:
+            raise ValueError
+    except ValueError:
+        raise BridgeError(f"{url}: baud={baud_text!r} is not a positive integer") from None
+    if parts.scheme == "serial":
+        if options:
+            raise BridgeError(f"{url}: unknown option(s) {sorted(options)}; only baud= is known")
+        device = parts.netloc + parts.path
+        if not device:
+            raise BridgeError(f"{url}: no device; write e.g. serial:///dev/ttyACM0")
+        return device, baudrate
+    # loop:// and socket:// keep pyserial's own options (e.g. ?logging=debug).
+    rest = "&".join(f"{key}={value}" for key, value in options.items())
+    target = f"{parts.scheme}://{parts.netloc}{parts.path}" + (f"?{rest}" if rest else "")
+    return target, baudrate
+
+
+class SerialBridge(MotorBridge):
+    """MotorBridge over the MAC serial protocol to the ATmega328P firmware or its emulator."""
+
+    def __init__(
+        self,
+        url: str,
+        clock: Clock,
+        calibration: Calibration | None = None,
+        *,
+        port: SerialLike | None = None,
+        watchdog_ms: int = 100,
+        status_period_ms: int = 20,
+        estop_active_high: bool = False,
+        ping_interval_s: float = PING_INTERVAL_S,
+        reconnect_interval_s: float = RECONNECT_INTERVAL_S,
+        write_timeout_s: float = WRITE_TIMEOUT_S,
+    ) -> None:
+        super().__init__(url, clock, calibration)
+        self._given_port = port
+        if port is None:
+            self._target, self._baudrate = _serial_target(url)
+        else:
+            self._target, self._baudrate = url, DEFAULT_BAUD
+        self._board_settings = (watchdog_ms, status_period_ms, estop_active_high)
+        self._config: protocol.Config | None = None
+        self._ping_interval_ns = int(ping_interval_s * 1e9)
+        self._reconnect_interval_ns = int(reconnect_interval_s * 1e9)
+        self._write_timeout_s = write_timeout_s
+        self._port: SerialLike | None = None
+        self._decoder = protocol.FrameDecoder()
+        self._tx_sequence = 0
+        self._connected_ns = 0
+        self._next_ping_ns = 0
+        self._next_reconnect_ns = 0
+        self._next_config_ns = 0
+        self._config_sequence = 0
+        self._config_confirmed = False
+        self._last_error = ""
+        self._last_status: protocol.Status | None = None
+        self._last_status_ns: int | None = None
+        self._status_reference: int | None = None
+        self._rtt_ms: float | None = None
+        self._board_offset = (0, 0, 0)  # good, crc, gaps of the board before its last reboot
+        self._frames_sent = 0
+        self._write_errors = 0
+        self._status_gaps = 0
+        self._unexpected = 0
+        self._reconnects = 0
+        self._board_reboots = 0
+
+    # --- MotorBridge ----------------------------------------------------------------------
+    def _open(self) -> None:
+        self._config = board_config(self.calibration, *self._board_settings)
+        try:
+            self._connect()
+        except _LINK_ERRORS as error:
+            raise BridgeError(f"{self.url}: cannot open: {error}") from None
+
+    def _send(self, command: Command) -> None:
+        now_ns = self.clock.now_ns()
+        if self._port is None:
+            # After a reconnect the handshake's neutral goes first; this tick's command waits.
+            self._try_reconnect(now_ns)
+            return
+        self._poll()
+        if self._port is None:
+            return
+        calibration = self.calibration
+        frame = protocol.Command(
+            steering_us=calibration.steering_us(command.steering),
+            throttle_us=calibration.throttle_us(command.throttle),
+            armed=command.armed,
+            estop=command.reason == Reason.ESTOP,
+        )
+        self._write(frame)
+        if self._port is not None and now_ns >= self._next_ping_ns:
+            self._ping(now_ns)
+
+    def _health(self) -> BridgeHealth:
+        now_ns = self.clock.now_ns()
+        if self._port is None:
+            self._try_reconnect(now_ns)
+        if self._port is not None:
+            self._poll()
+        status = self._last_status
+        status_age_ms = (
+            None if self._last_status_ns is None else (now_ns - self._last_status_ns) / 1e6
+        )
+        connected, detail = self._link_state(now_ns, status_age_ms)
+        board_good, board_crc, board_gaps = self._board_offset
+        if status is not None:
+            board_good += status.good_frames
+            board_crc += status.crc_errors
+            board_gaps += status.sequence_gaps
+        received = self._decoder.counters
+        return BridgeHealth(
+            connected=connected,
+            estop=status.estop_input if status is not None else False,
+            failsafe=status.failsafe if status is not None else False,
+            rtt_ms=self._rtt_ms,
+            status_age_ms=status_age_ms,
+            good_frames=board_good + received.frames,
+            crc_errors=board_crc + received.crc_errors,
+            sequence_gaps=board_gaps + self._status_gaps,
+            firmware_version=(
+                ".".join(str(part) for part in status.firmware_version)
+                if status is not None
+                else None
+            ),
+            detail=detail,
+        )
+
+    def _close(self) -> None:
+        self._drop_port()
+
+    # --- extras ---------------------------------------------------------------------------
+    @property
+    def last_status(self) -> protocol.Status | None:
+        """The newest STATUS from the board (pulses it outputs, its counters)."""
+        return self._last_status
+
+    def host_counters(self) -> HostCounters:
+        received = self._decoder.counters
+        return HostCounters(
+            frames_sent=self._frames_sent,
+            write_errors=self._write_errors,
+            received=replace(received),
+            status_gaps=self._status_gaps,
+            unexpected_frames=self._unexpected,
+            reconnects=self._reconnects,
+            board_reboots=self._board_reboots,
+        )
+
+    # --- link -----------------------------------------------------------------------------
+    def _connect(self) -> None:
+        port = self._given_port
+        if port is None:
+            port = serial.serial_for_url(
+                self._target,
+                baudrate=self._baudrate,
+                timeout=0,
+                write_timeout=self._write_timeout_s,
+            )
+        elif not port.is_open:
+            opener: Any = port
+            opener.open()
+        self._port = port
+        self._decoder.reset()
+        now_ns = self.clock.now_ns()
+        self._connected_ns = now_ns
+        self._status_reference = None
+        self._last_error = ""
+        self._handshake(now_ns)
+
+    def _handshake(self, now_ns: int) -> None:
+        """CONFIG, a neutral disarmed COMMAND, and a PING (docs/protocol.md, section 7)."""
+        assert self._config is not None
+        self._send_config(now_ns)
+        neutral = self.calibration
+        self._write(
+            protocol.Command(neutral.steering_us(0.0), neutral.throttle_us(0.0), armed=False)
+        )
+        if self._port is not None:
+            self._ping(now_ns)
+
+    def _send_config(self, now_ns: int) -> None:
+        assert self._config is not None
+        self._config_sequence = self._tx_sequence
+        self._config_confirmed = False
+        self._write(self._config)
+        # Give the board 5 STATUS periods to show it has taken it before sending it again.
+        self._next_config_ns = now_ns + 5 * self._config.status_period_ms * 1_000_000
+
+    def _board_has_our_config(self, status: protocol.Status) -> bool:
+        """The board is configured and has accepted our CONFIG or a later frame of ours.
+
+        "Ours" means a sequence number in [CONFIG's, the last we sent], modulo 2^16: that
+        is only unambiguous for a while, so it is checked until the board first confirms;
+        after that only a board that has lost its config counts."""
+        if not status.configured:
+            self._config_confirmed = False
+        elif not self._config_confirmed:
+            since_config = (status.last_sequence - self._config_sequence) & 0xFFFF
+            sent_since_config = (self._tx_sequence - 1 - self._config_sequence) & 0xFFFF
+            self._config_confirmed = since_config <= sent_since_config
+        return self._config_confirmed
+
+    def _try_reconnect(self, now_ns: int) -> bool:
+        if now_ns < self._next_reconnect_ns:
+            return False
+        self._next_reconnect_ns = now_ns + self._reconnect_interval_ns
+        try:
+            self._connect()
+        except _LINK_ERRORS as error:
+            self._port = None
+            self._last_error = f"reconnecting: {error}"
+            return False
+        self._reconnects += 1
+        return self._port is not None
+
+    def _drop_port(self, error: BaseException | None = None) -> None:
+        port, self._port = self._port, None
+        if error is not None:
+            self._last_error = f"link lost: {error}"
+            self._next_reconnect_ns = self.clock.now_ns() + self._reconnect_interval_ns
+        if port is not None:
+            try:
+                port.close()
+            except _LINK_ERRORS:
+                pass
+
+    def _write(self, message: protocol.Message) -> None:
+        port = self._port
+        if port is None:
+            return
+        wire = protocol.encode_frame(message, self._tx_sequence)
+        self._tx_sequence = (self._tx_sequence + 1) & 0xFFFF
+        try:
+            port.write(wire)
+        except serial.SerialTimeoutException:
+            self._write_errors += 1  # stalled, not gone: the next frame resynchronises
+            return
+        except _LINK_ERRORS as error:
+            self._write_errors += 1
+            self._drop_port(error)
+            return
+        self._frames_sent += 1
+
+    def _ping(self, now_ns: int) -> None:
+        self._write(protocol.Ping((now_ns // 1000) & 0xFFFFFFFF))
+        self._next_ping_ns = now_ns + self._ping_interval_ns
+
+    def _poll(self) -> None:
+        """Read whatever has arrived, without blocking, and act on it."""
+        port = self._port
+        if port is None:
+            return
+        try:
+            # in_waiting is only a hint (socket:// says 1 for "some"); with timeout=0 a
+            # read returns at once with what is there.
+            data = port.read(max(port.in_waiting, READ_CHUNK))
+        except _LINK_ERRORS as error:
+            self._drop_port(error)
+            return
+        if not data:
+            return
+        now_ns = self.clock.now_ns()
+        for frame in self._decoder.feed(data):
+            if frame.type == protocol.MessageType.STATUS:
+                status = protocol.parse_message(frame)
+                assert isinstance(status, protocol.Status)
+                self._on_status(frame.sequence, status, now_ns)
+            elif frame.type == protocol.MessageType.PONG:
+                pong = protocol.parse_message(frame)
+                assert isinstance(pong, protocol.Pong)
+                self._accept_sequence(frame.sequence)  # the echo validates it anyway
+                rtt_us = ((now_ns // 1000) - pong.host_time_us) & 0xFFFFFFFF
+                self._rtt_ms = rtt_us / 1000.0
+            else:
+                self._unexpected += 1
+
+    def _on_status(self, sequence: int, status: protocol.Status, now_ns: int) -> None:
+        previous = self._last_status
+        if previous is not None and status.uptime_ms < previous.uptime_ms:
+            # The board rebooted: its counters and sequence numbers start over.
+            self._board_reboots += 1
+            good, crc, gaps = self._board_offset
+            self._board_offset = (
+                good + previous.good_frames,
+                crc + previous.crc_errors,
+                gaps + previous.sequence_gaps,
+            )
+            self._status_reference = None
+        if not self._accept_sequence(sequence):
+            return  # duplicate or delayed STATUS
+        self._last_status = status
+        self._last_status_ns = now_ns
+        if not self._board_has_our_config(status) and now_ns >= self._next_config_ns:
+            # Our CONFIG was lost, or the board rebooted after it (an Uno resets when the
+            # port opens); without it the board may also still hold another session's
+            # sequence reference and reject all we send.
+            self._send_config(now_ns)
+
+    def _accept_sequence(self, sequence: int) -> bool:
+        """Board frames (STATUS and PONG) share one counter; count the ones missing."""
+        if self._status_reference is not None:
+            ahead = protocol.sequence_ahead(sequence, self._status_reference)
+            if ahead == 0:
+                return False
+            self._status_gaps += ahead - 1
+        self._status_reference = sequence
+        return True
+
+    def _link_state(self, now_ns: int, status_age_ms: float | None) -> tuple[bool, str]:
+        if self._port is None:
+            return False, self._last_error or "disconnected"
+        assert self._config is not None
+        lost_after_ms = max(
+            LOST_AFTER_PERIODS * self._config.status_period_ms, LOST_AFTER_MIN_S * 1000
+        )
+        since_connect_ms = (now_ns - self._connected_ns) / 1e6
+        fresh = (
+            self._last_status_ns is not None
+            and self._last_status_ns >= self._connected_ns
+            and status_age_ms is not None
+            and status_age_ms <= lost_after_ms
+        )
+        if fresh:
+            return True, ""
+        if since_connect_ms <= lost_after_ms and (
+            self._last_status_ns is None or self._last_status_ns < self._connected_ns
+        ):
+            return True, "waiting for the first STATUS"
+        return False, f"no STATUS from the board for {lost_after_ms:.0f} ms"

@@ -1,0 +1,341 @@
+"""`car.toml`: the car's configuration, validated at start, unknown keys rejected, every
+field overridable by a command-line flag (see examples/car.toml).
+
+Sections and fields are declared once, in FIELDS; the TOML reader, the flags of `mac-run`
+and the error messages all come from that table. Values are merged defaults <- car.toml <-
+flags, and an error names where the bad value came from (`car.toml: [loop].latency_ms` or
+`--latency-ms`). Relative file paths in car.toml (model, contract, calibration, telemetry)
+are taken relative to the folder car.toml is in; on the command line, to the current folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mac_runtime.errors import UserError
+from mac_runtime.governor import SafetyLimits
+from mac_runtime.loop import START_POLICIES, LoopConfig
+from mac_runtime.onnx_session import DEFAULT_PROVIDERS
+from mac_runtime.tomlfile import load_toml, reject_unknown_keys
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    path: str = ""
+    providers: tuple[str, ...] = DEFAULT_PROVIDERS
+    threads: int = 1
+    resize: bool = False
+    contract: str = ""  # contract fields to override: a JSON file, or inline JSON
+
+    def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"threads: {self.threads}; need at least 1")
+
+
+@dataclass(frozen=True)
+class SourceSettings:
+    url: str = ""
+
+
+@dataclass(frozen=True)
+class BridgeSettings:
+    url: str = "null://"
+    calibration: str = ""  # calibration.toml; empty = the bridge's defaults
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    dir: str = ""  # tub folder; empty = no telemetry
+    frames: bool = False  # also store each tick's camera frame
+
+
+@dataclass(frozen=True)
+class CarConfig:
+    model: ModelSettings = field(default_factory=ModelSettings)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    source: SourceSettings = field(default_factory=SourceSettings)
+    bridge: BridgeSettings = field(default_factory=BridgeSettings)
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+    telemetry: TelemetrySettings = field(default_factory=TelemetrySettings)
+
+    def contract_overrides(self) -> dict[str, Any] | None:
+        return parse_contract_overrides(self.model.contract)
+
+
+@dataclass(frozen=True)
+class Field:
+    section: str
+    key: str
+    kind: str  # "float", "int", "str", "bool", "str_list", "int_list"
+    help: str
+    flag: str = ""  # default: --key-with-dashes
+    is_path: bool = False
+    choices: tuple[str, ...] = ()
+
+    @property
+    def flag_name(self) -> str:
+        return self.flag or "--" + self.key.replace("_", "-")
+
+    @property
+    def dest(self) -> str:
+        return f"{self.section}__{self.key}"
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("model", "path", "str", "the exported .onnx pilot", flag="--model", is_path=True),
+    Field(
+        "model",
+        "providers",
+        "str_list",
+        "onnxruntime execution providers in order of preference, comma-separated; "
+        "CPU is always the last fallback",
+    ),
+    Field("model", "threads", "int", "onnxruntime intra-op threads"),
+    Field("model", "resize", "bool", "resize frames to the model's size when the source differs"),
+    Field(
+        "model",
+        "contract",
+        "str",
+        "contract fields to override (JSON file or inline JSON); a model without a "
+        "contract needs all of them",
+        is_path=True,
+    ),
+    Field("loop", "rate_hz", "float", "control rate"),
+    Field("loop", "latency_ms", "float", "fixed delay from frame capture to command emit"),
+    Field("loop", "stale_ms", "float", "frames older than this are stale: neutral"),
+    Field("loop", "spin_ms", "float", "busy-wait before each deadline for a precise wake-up"),
+    Field(
+        "loop",
+        "start_policy",
+        "str",
+        "neutral: neutral until the frame history is full; pad: pad it with the first frame",
+        choices=START_POLICIES,
+    ),
+    Field(
+        "loop",
+        "realtime_priority",
+        "int",
+        "SCHED_FIFO priority 1-99 where the OS allows (0 = leave alone)",
+    ),
+    Field("loop", "cpu_affinity", "int_list", "CPUs to pin to, comma-separated (empty = all)"),
+    Field(
+        "source",
+        "url",
+        "str",
+        "frame source: camera:INDEX, realsense:, replay:TUB, sim:TRACK",
+        flag="--source",
+    ),
+    Field(
+        "bridge",
+        "url",
+        "str",
+        "motor bridge: serial://..., can://..., sim://, null://",
+        flag="--bridge",
+    ),
+    Field("bridge", "calibration", "str", "calibration.toml for the bridge", is_path=True),
+    Field("safety", "steering_max", "float", "largest |steering|, in (0, 1]"),
+    Field("safety", "throttle_max", "float", "largest forward throttle, in [0, 1]"),
+    Field("safety", "throttle_min", "float", "most reverse throttle, in [-1, 0]"),
+    Field("safety", "steering_slew_per_tick", "float", "largest steering change per tick"),
+    Field(
+        "safety",
+        "throttle_slew_per_tick",
+        "float",
+        "largest throttle increase away from neutral per tick",
+    ),
+    Field(
+        "safety", "hold_ticks", "int", "ticks the previous command is held after a deadline miss"
+    ),
+    Field(
+        "telemetry",
+        "dir",
+        "str",
+        "tub folder for per-tick telemetry (empty = none)",
+        flag="--telemetry",
+        is_path=True,
+    ),
+    Field(
+        "telemetry",
+        "frames",
+        "bool",
+        "store each tick's camera frame in the telemetry tub",
+        flag="--telemetry-frames",
+    ),
+)
+
+SECTIONS: dict[str, type] = {
+    "model": ModelSettings,
+    "loop": LoopConfig,
+    "source": SourceSettings,
+    "bridge": BridgeSettings,
+    "safety": SafetyLimits,
+    "telemetry": TelemetrySettings,
+}
+
+
+def _type_name(kind: str) -> str:
+    return {
+        "float": "a number",
+        "int": "an integer",
+        "str": "a string",
+        "bool": "true or false",
+        "str_list": "a list of strings",
+        "int_list": "a list of integers",
+    }[kind]
+
+
+def _check_toml_value(spec: Field, value: Any, where: str) -> Any:
+    """A TOML value of the right kind, converted to what the dataclass holds."""
+    ok = True
+    if spec.kind == "float":
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif spec.kind == "int":
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif spec.kind == "str":
+        ok = isinstance(value, str)
+    elif spec.kind == "bool":
+        ok = isinstance(value, bool)
+    elif spec.kind == "str_list":
+        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+        value = tuple(value) if ok else value
+    elif spec.kind == "int_list":
+        ok = isinstance(value, list) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value
+        )
+        value = tuple(value) if ok else value
+    if not ok:
+        raise UserError(f"{where}: expected {_type_name(spec.kind)}, got {value!r}")
+    return value
+
+
+def _parse_flag_value(spec: Field, text: Any) -> Any:
+    if spec.kind == "bool":
+        return bool(text)
+    try:
+        if spec.kind == "float":
+            return float(text)
+        if spec.kind == "int":
+            return int(text)
+        if spec.kind == "str_list":
+            return tuple(item.strip() for item in text.split(",") if item.strip())
+        if spec.kind == "int_list":
+            return tuple(int(item) for item in text.split(",") if item.strip())
+    except ValueError:
+        raise UserError(f"{spec.flag_name}: {text!r} is not {_type_name(spec.kind)}") from None
+    return text
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per field of FIELDS (default: not given, so car.toml's value stands)."""
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for spec in FIELDS:
+        group = groups.setdefault(
+            spec.section, parser.add_argument_group(f"[{spec.section}] (car.toml section)")
+        )
+        if spec.kind == "bool":
+            group.add_argument(
+                spec.flag_name,
+                dest=spec.dest,
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=spec.help,
+            )
+        else:
+            group.add_argument(
+                spec.flag_name,
+                dest=spec.dest,
+                default=None,
+                help=spec.help,
+                choices=spec.choices or None,
+                metavar=spec.key.upper() if not spec.choices else None,
+            )
+
+
+_FIELD_PREFIX = re.compile(r"^(\w+): (.*)$", re.DOTALL)
+
+
+def build_config(config_path: str | Path | None, flags: argparse.Namespace | None) -> CarConfig:
+    """defaults <- car.toml <- flags, validated. UserError names the file and field, or flag."""
+    values: dict[str, dict[str, Any]] = {name: {} for name in SECTIONS}
+    origin: dict[tuple[str, str], str] = {}
+    by_key = {(spec.section, spec.key): spec for spec in FIELDS}
+    if config_path is not None:
+        config_path = Path(config_path)
+        document = load_toml(config_path)
+        reject_unknown_keys(document, set(SECTIONS), str(config_path))
+        for section, table in document.items():
+            where = f"{config_path}: [{section}]"
+            if not isinstance(table, dict):
+                raise UserError(f"{where}: expected a table")
+            allowed = {spec.key for spec in FIELDS if spec.section == section}
+            reject_unknown_keys(table, allowed, where)
+            for key, raw in table.items():
+                spec = by_key[(section, key)]
+                value = _check_toml_value(spec, raw, f"{where}.{key}")
+                if spec.is_path and value and not _is_inline_json(value):
+                    candidate = Path(value).expanduser()
+                    if not candidate.is_absolute():
+                        value = str(config_path.parent / candidate)
+                values[section][key] = value
+                origin[(section, key)] = f"{where}.{key}"
+    if flags is not None:
+        for spec in FIELDS:
+            given = getattr(flags, spec.dest, None)
+            if given is not None:
+                values[spec.section][spec.key] = _parse_flag_value(spec, given)
+                origin[(spec.section, spec.key)] = spec.flag_name
+    sections: dict[str, Any] = {}
+    for section, cls in SECTIONS.items():
+        try:
+            sections[section] = cls(**values[section])
+        except ValueError as error:
+            message = str(error)
+            match = _FIELD_PREFIX.match(message)
+            if match and (section, match.group(1)) in by_key:
+                key = match.group(1)
+                where = origin.get((section, key), f"[{section}].{key} (default)")
+                raise UserError(f"{where}: {match.group(2)}") from None
+            raise UserError(f"[{section}]: {message}") from None
+    config = CarConfig(**sections)
+    if not config.model.path:
+        raise UserError("no model: give --model PATH.onnx or [model].path in car.toml")
+    if not config.source.url:
+        raise UserError("no source: give --source URL or [source].url in car.toml")
+    if not config.bridge.url:
+        raise UserError("no bridge: give --bridge URL or [bridge].url in car.toml (null:// drops)")
+    config.contract_overrides()  # fails now, not after the model loaded
+    return config
+
+
+def _is_inline_json(text: str) -> bool:
+    return text.lstrip().startswith("{")
+
+
+def parse_contract_overrides(text: str) -> dict[str, Any] | None:
+    """`model.contract`: inline JSON (starts with `{`) or a JSON file; '' = none."""
+    if not text:
+        return None
+    if _is_inline_json(text):
+        where, document_text = "model.contract (inline JSON)", text
+    else:
+        path = Path(text)
+        where = str(path)
+        try:
+            document_text = path.read_text()
+        except FileNotFoundError:
+            raise UserError(f"model.contract: {path}: no such file") from None
+        except OSError as error:
+            raise UserError(f"model.contract: {path}: cannot read ({error.strerror})") from None
+    try:
+        document = json.loads(document_text)
+    except json.JSONDecodeError as error:
+        raise UserError(f"{where}: not valid JSON ({error})") from None
+    if not isinstance(document, dict):
+        raise UserError(f"{where}: expected a JSON object of contract fields")
+    return document

@@ -1,0 +1,124 @@
+"""`replay:TUB[?rate=HZ&loop=BOOL&preload=BOOL]`: a recorded tub played back as a camera.
+
+The tub's records (deleted ones skipped) become frames at a fixed `rate` (default 20 Hz,
+the rate tubs are recorded at), on the injected clock, starting at the first `latest()`
+call: frame i is available from `start + i / rate` and carries that time as its capture
+time. So a loop at the same rate sees each record once, in lockstep on a virtual clock and
+in real time on the wall clock alike. Once it has served the last record it sets `exhausted`
+(mac-run stops there) and keeps returning that record, which goes stale (neutral) if the
+loop runs on; with `loop` it starts over instead (sequence numbers keep counting).
+
+Frames are decoded when first needed, or all at open with `preload` (benchmarks: then
+`latest()` costs nothing).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mac_runtime.camera_sources import parse_options
+from mac_runtime.clock import Clock
+from mac_runtime.errors import UserError
+from mac_runtime.messages import RgbdFrame
+from mac_runtime.sources import FrameSource
+from mac_runtime.tub import DEPTH_KEY, IMAGE_KEY, TubReader
+
+DEFAULT_RATE_HZ = 20.0  # DonkeyCar records at DRIVE_LOOP_HZ = 20
+
+
+class ReplaySource(FrameSource):
+    def __init__(self, url: str, clock: Clock) -> None:
+        super().__init__(url, clock)
+        body, options = parse_options(url, {"rate": float, "loop": bool, "preload": bool})
+        if not body:
+            raise UserError(f"source URL {url!r}: expected replay:PATH_TO_TUB")
+        self.path = Path(body)
+        self.rate_hz = options.get("rate", DEFAULT_RATE_HZ)
+        if not self.rate_hz > 0:
+            raise UserError(f"source URL {url!r}: rate must be > 0")
+        self.loop = options.get("loop", False)
+        self.preload = options.get("preload", False)
+        self.period_ns = round(1e9 / self.rate_hz)
+        self.has_depth = False
+        self.exhausted = False
+        self._reader: TubReader | None = None
+        self._records: list[dict] = []
+        self._decoded: list[tuple[np.ndarray, np.ndarray | None]] = []
+        self._size: tuple[int, int] | None = None
+        self._start_ns: int | None = None
+        self._frame: RgbdFrame | None = None
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        if self._size is None:
+            raise RuntimeError(f"source {self.url}: frame size unknown before open()")
+        return self._size
+
+    def _open(self) -> None:
+        if not self.path.is_dir():
+            raise UserError(f"source {self.url}: {self.path} is not a folder (a tub)")
+        reader = TubReader(self.path)
+        records = [record for record in reader.records() if IMAGE_KEY in record]
+        if not records:
+            raise UserError(f"source {self.url}: the tub has no records with {IMAGE_KEY!r}")
+        self._reader = reader
+        self._records = records
+        self.has_depth = all(DEPTH_KEY in record for record in records)
+        first_rgb, _ = self._decode(0)
+        self._size = (int(first_rgb.shape[0]), int(first_rgb.shape[1]))
+        if self.preload:
+            self._decoded = [
+                self._decode(index)
+                for index in tqdm(
+                    range(len(records)),
+                    desc="decoding tub",
+                    unit="frame",
+                    leave=False,
+                    disable=len(records) < 500,
+                )
+            ]
+        self._start_ns = None
+        self._frame = None
+        self.exhausted = False
+
+    def _decode(self, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+        assert self._reader is not None
+        record = self._records[index]
+        rgb = self._reader.image(record)
+        depth = self._reader.depth(record) if self.has_depth else None
+        if (rgb.shape[0], rgb.shape[1]) != (self._size or rgb.shape[:2]):
+            raise UserError(
+                f"source {self.url}: record {record.get('_index')} is {rgb.shape[0]}x"
+                f"{rgb.shape[1]}, the first is {self._size[0]}x{self._size[1]}"  # type: ignore[index]
+            )
+        rgb.flags.writeable = False
+        if depth is not None:
+            depth.flags.writeable = False
+        return rgb, depth
+
+    def _latest(self) -> RgbdFrame | None:
+        now = self.clock.now_ns()
+        if self._start_ns is None:
+            self._start_ns = now
+        position = (now - self._start_ns) // self.period_ns
+        count = len(self._records)
+        if not self.loop and position >= count - 1:
+            self.exhausted = True  # the last frame: nothing new will come
+            position = count - 1
+        if self._frame is not None and self._frame.sequence == position:
+            return self._frame
+        index = position % count
+        rgb, depth = self._decoded[index] if self.preload else self._decode(index)
+        self._frame = RgbdFrame(
+            sequence=position,
+            capture_ns=self._start_ns + position * self.period_ns,
+            rgb=rgb,
+            depth=depth,
+        )
+        return self._frame

@@ -1,0 +1,213 @@
+"""`mac-sil`: drive and record in the simulator.
+
+    mac-sil drive --expert --track mini_monaco --laps 3 [--json out.json]
+    mac-sil record --track generated:7 --frames 2000 --out data/tub_gen7 [--noise 0.3]
+
+Subcommands come from a table of `add_parsers(subparsers)` functions: this module's own,
+then those of the optional modules in OPTIONAL_SUBCOMMAND_MODULES when they are installed
+(the SIL harness's `eval` and `latency-sweep`). Each parser sets `handler=`, a function
+of the parsed arguments returning the exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from firmware_bridge.calibration import Calibration, load_calibration
+from mac_runtime.errors import UserError, cli_errors
+from sim_harness.camera import CameraConfig
+from sim_harness.track import load_track
+from sim_harness.vehicle import PRESETS, preset
+from sim_harness.world import World
+
+OPTIONAL_SUBCOMMAND_MODULES = ("sim_harness.eval_cli",)
+
+
+# --- shared options ------------------------------------------------------------------------
+def add_world_arguments(parser: argparse.ArgumentParser, track_required: bool = True) -> None:
+    """--track, --vehicle, --calibration, --seed and the camera options."""
+    parser.add_argument(
+        "--track",
+        required=track_required,
+        default=None if track_required else "mini_monaco",
+        help="mini_monaco, generated[:SEED] or a track JSON file (docs/tracks.md)",
+    )
+    parser.add_argument(
+        "--vehicle", default="donkey_1_16", choices=sorted(PRESETS), help="vehicle preset"
+    )
+    parser.add_argument("--calibration", help="calibration.toml (default: 1000-2000 us)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of camera and noise")
+    camera = parser.add_argument_group("camera")
+    defaults = CameraConfig()
+    camera.add_argument("--width", type=int, default=defaults.width)
+    camera.add_argument("--height", type=int, default=defaults.height)
+    camera.add_argument("--fov-deg", type=float, default=defaults.horizontal_fov_deg)
+    camera.add_argument("--mount-height-m", type=float, default=defaults.mount_height_m)
+    camera.add_argument("--pitch-down-deg", type=float, default=defaults.pitch_down_deg)
+    camera.add_argument("--max-range-m", type=float, default=defaults.max_range_m)
+    camera.add_argument(
+        "--variation", action="store_true", help="vary lighting and colours per frame (seeded)"
+    )
+
+
+def camera_config_from_args(args: argparse.Namespace) -> CameraConfig:
+    try:
+        return CameraConfig(
+            width=args.width,
+            height=args.height,
+            horizontal_fov_deg=args.fov_deg,
+            mount_height_m=args.mount_height_m,
+            pitch_down_deg=args.pitch_down_deg,
+            max_range_m=args.max_range_m,
+            variation=args.variation,
+        )
+    except ValueError as error:
+        raise UserError(f"camera: {error}") from None
+
+
+def world_from_args(args: argparse.Namespace) -> World:
+    calibration = load_calibration(args.calibration) if args.calibration else Calibration()
+    return World(
+        load_track(args.track),
+        vehicle_params=preset(args.vehicle),
+        calibration=calibration,
+        camera_config=camera_config_from_args(args),
+        seed=args.seed,
+    )
+
+
+def write_json_atomic(path: str | Path, document: Any) -> None:
+    """Write JSON to a temporary file beside `path`, then rename it over `path`."""
+    path = Path(path)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise UserError(f"{path}: no such folder {directory}")
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
+    try:
+        with os.fdopen(handle, "w") as stream:
+            json.dump(document, stream, indent=2)
+            stream.write("\n")
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+# --- drive ---------------------------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def add_drive_parser(subparsers: Any) -> None:
+    parser = subparsers.add_parser("drive", help="drive laps in the simulator")
+    parser.add_argument(
+        "--expert", action="store_true", help="the expert driver (pure pursuit), state-based"
+    )
+    parser.add_argument("--laps", type=_positive_int, default=3)
+    parser.add_argument("--hz", type=float, default=20.0, help="control rate")
+    parser.add_argument(
+        "--push-m", type=float, default=0.3, help="lateral push after the laps (0: none)"
+    )
+    parser.add_argument("--json", help="write the metrics document here")
+    add_world_arguments(parser)
+    parser.set_defaults(handler=run_drive)
+
+
+def run_drive(args: argparse.Namespace) -> int:
+    from sim_harness.drive import drive_expert
+
+    if not args.expert:
+        raise UserError("drive: only --expert is available here; run a model with mac-sil eval")
+    if not 1.0 <= args.hz <= 1000.0:
+        raise UserError(f"--hz {args.hz}: use 1-1000")
+    world = world_from_args(args)
+    result = drive_expert(world, args.laps, control_hz=args.hz, push_m=args.push_m or None)
+    document = result.document()
+    document["track"] = world.track.name
+    document["vehicle"] = world.params.name
+    print(f"expert on {world.track.name} ({world.track.length_m:.1f} m), {world.params.name}")
+    for number, lap_time in enumerate(result.lap_times_s, start=1):
+        print(f"  lap {number:3d}  {lap_time:7.2f} s")
+    if result.lap_times_s:
+        print(
+            f"  mean {document['lap_time_mean_s']:.2f} s  std {document['lap_time_std_s']:.2f} s"
+            f"  deviations {result.deviations}  collisions {result.collisions}"
+            f"  |cte| {result.cte_mean_m:.3f} m"
+            + (f"  response {result.response_s:.2f} s" if result.response_s is not None else "")
+        )
+    if result.timed_out:
+        print(f"  stopped after {result.sim_time_s:.0f} s: {result.laps_completed} laps done")
+    if args.json:
+        write_json_atomic(args.json, document)
+    return 0 if result.laps_completed == args.laps else 1
+
+
+# --- record --------------------------------------------------------------------------------
+def add_record_parser(subparsers: Any) -> None:
+    parser = subparsers.add_parser("record", help="record a tub driven by the expert")
+    parser.add_argument("--frames", type=_positive_int, required=True)
+    parser.add_argument("--out", required=True, help="new tub folder")
+    parser.add_argument(
+        "--noise",
+        default="0",
+        help="executed-command noise: STD (steering) or steering=S,throttle=T,tau=SECONDS",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_world_arguments(parser)
+    parser.set_defaults(handler=run_record)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from sim_harness.record import parse_noise, record_tub
+
+    noise = parse_noise(args.noise)
+    world = world_from_args(args)
+    summary = record_tub(
+        world, args.frames, args.out, noise=noise, seed=args.seed, progress=not args.quiet
+    )
+    state = "interrupted, kept" if summary.interrupted else "wrote"
+    print(
+        f"{state} {summary.frames} frames ({summary.sim_time_s:.1f} s) to {summary.path}: "
+        f"{summary.laps_completed} laps, {summary.off_track_events} off-track, "
+        f"{summary.collisions} collisions"
+    )
+    return 130 if summary.interrupted else 0
+
+
+# --- entry point ---------------------------------------------------------------------------
+SUBCOMMANDS: list[Callable[[Any], None]] = [add_drive_parser, add_record_parser]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mac-sil", description="Software-in-the-loop: the car simulator and its tools."
+    )
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add_parsers in SUBCOMMANDS:
+        add_parsers(subparsers)
+    for module_name in OPTIONAL_SUBCOMMAND_MODULES:
+        if importlib.util.find_spec(module_name) is not None:
+            importlib.import_module(module_name).add_parsers(subparsers)
+    return parser
+
+
+@cli_errors
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.handler(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
