@@ -79,14 +79,19 @@ def _frames(count: int, height: int, width: int, seed: int = 0) -> list[RgbdFram
 def time_pilot(pilot: Pilot, frames: list[RgbdFrame], ticks: int) -> float:
     """Median ms of push(new frame) + infer() once the pilot is ready."""
     index = 0
-    while not pilot.ready:
-        pilot.push(frames[index % len(frames)])
+
+    def next_frame() -> RgbdFrame:
+        # consecutive sequence numbers: a stream pilot resets on a gap
+        nonlocal index
+        image = frames[index % len(frames)]
         index += 1
+        return RgbdFrame(index, index * 50_000_000, image.rgb, image.depth)
+
+    while not pilot.ready:
+        pilot.push(next_frame())
     timings = []
     for tick in range(ticks + 5):
-        frame = frames[index % len(frames)]
-        frame = RgbdFrame(index, index * 50_000_000, frame.rgb, frame.depth)
-        index += 1
+        frame = next_frame()
         start = time.perf_counter_ns()
         pilot.push(frame)
         pilot.infer()

@@ -195,7 +195,8 @@ def stream_macs(stream: StreamModule) -> int:
         def forward(self, frame: torch.Tensor) -> torch.Tensor:
             return self.stream(frame, *self.stream.initial_states())[0]
 
-    return count_macs(_Tick(), stream.frame_shape)
+    # eval(): count_macs restores the probe's mode, and train() would reach the shared layers
+    return count_macs(_Tick().eval(), stream.frame_shape)
 
 
 # --- contract -------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ prints the device path (`serial:///dev/pts/N` works as a bridge URL); `run_pty_e
 is the same as a function, and `PtyEmulator` runs it in a background thread.
 
 Time resolution is 1 us (the board's is 4 us); transmission time on the wire is not modelled.
+A FirmwareEmulator is not thread-safe: PtyEmulator guards its own with `lock`.
 """
 
 from __future__ import annotations

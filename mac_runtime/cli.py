@@ -111,8 +111,12 @@ def drive(
     quiet: bool,
     started_ns: int,
 ) -> int:
-    scheduling = apply_scheduling(config.loop)
     clock = WallClock(spin_ns=round(config.loop.spin_ms * 1e6))
+    # Cheap checks first (URLs, calibration), then the model, then the devices: the source
+    # before the bridge, so nothing is connected to the motors until everything checked out.
+    source = open_source(config.source.url, clock)
+    calibration = load_calibration(config.bridge.calibration) if config.bridge.calibration else None
+    bridge = open_bridge(config.bridge.url, clock, calibration)
     pilot = load_pilot(
         config.model.path,
         threads=config.model.threads,
@@ -121,14 +125,11 @@ def drive(
         contract_overrides=config.contract_overrides(),
         resize=config.model.resize,
     )
-    calibration = load_calibration(config.bridge.calibration) if config.bridge.calibration else None
-    source = open_source(config.source.url, clock)
-    bridge = None
+    scheduling = apply_scheduling(config.loop)
     telemetry = None
     try:
         source.open()
         check_compatible(pilot, source)
-        bridge = open_bridge(config.bridge.url, clock, calibration)
         bridge.open()
         if config.telemetry.dir:
             telemetry = TubTelemetry(
@@ -158,8 +159,7 @@ def drive(
             restore_signals()
     finally:
         # Bridge first: its close sends neutral (disarmed) before anything else goes.
-        if bridge is not None:
-            bridge.close()
+        bridge.close()
         if telemetry is not None:
             telemetry.close()
         source.close()

@@ -355,7 +355,9 @@ class ControlLoop:
         should_stop: Callable[[], bool] | None = None,
     ) -> LoopSummary:
         """Run until `ticks` ticks ran, `duration_s` passed on the loop's clock,
-        `should_stop()` is true or `request_stop()` was called; then send neutral."""
+        `should_stop()` is true or `request_stop()` was called; then send neutral
+        (SHUTDOWN), also when something raised. `should_stop` is called once before each
+        tick, so it doubles as a per-tick hook (scripted events in a simulation)."""
         if ticks is not None and ticks < 0:
             raise ValueError("ticks must be >= 0")
         self.open()
@@ -377,12 +379,12 @@ class ControlLoop:
                 deadline = start_ns + tick * period
                 if end_ns is not None and deadline >= end_ns:
                     break
+                stats.skipped += skipped_before  # counted once the tick after them runs
                 clock.sleep_until(deadline)
                 self._tick(tick, deadline, skipped_before, stats)
                 last_tick = tick
                 following = next_tick_after(tick, clock.now_ns(), start_ns, period)
                 skipped_before = following - tick - 1
-                stats.skipped += skipped_before
                 tick = following
         finally:
             self._shutdown(last_tick + 1, stats)

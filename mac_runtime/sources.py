@@ -84,7 +84,9 @@ def scheme_of(url: str) -> str:
 
 def load_class(table: dict[str, str], scheme: str, url: str, kind: str) -> Any:
     if scheme not in table:
-        raise UserError(f"{kind} URL {url!r}: unknown scheme {scheme!r}; use one of {sorted(table)}")
+        raise UserError(
+            f"{kind} URL {url!r}: unknown scheme {scheme!r}; use one of {sorted(table)}"
+        )
     module_name, _, class_name = table[scheme].partition(":")
     module = importlib.import_module(module_name)
     return getattr(module, class_name)

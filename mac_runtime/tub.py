@@ -155,7 +155,7 @@ class TubWriter:
             self._open_catalog()
         index = self.current_index
         stored: dict[str, Any] = {}
-        for key, kind in zip(self.inputs, self.types):
+        for key, kind in zip(self.inputs, self.types, strict=True):
             if key not in record:
                 continue
             value = record[key]

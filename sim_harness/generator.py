@@ -72,16 +72,15 @@ def generated_track(seed: int = 0) -> Track:
     )
     start = int(np.argmin(smoothed[: len(points)])) + window // 2
     points = np.roll(points, -start, axis=0)
-    track = Track(
+    road = Track(name="road", centre_line=points, width_m=GENERATED_WIDTH_M, closed=True)
+    return Track(
         name=f"generated:{seed}",
         centre_line=points,
         width_m=GENERATED_WIDTH_M,
         closed=True,
+        cones=_scatter_cones(road, rng),
         description=f"procedural track, seed {seed}: open ground, cones outside the road",
     )
-    track.cones = _scatter_cones(track, rng)
-    track.__post_init__()  # rebuild the lookup structures with the cones
-    return track
 
 
 def _local_turn(points: np.ndarray) -> np.ndarray:

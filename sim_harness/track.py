@@ -80,7 +80,7 @@ class _SegmentGrid:
         return self.cells.get((math.floor(x / _GRID_CELL_M), math.floor(y / _GRID_CELL_M)))
 
 
-@dataclass
+@dataclass(eq=False)  # numpy fields: compare geometry explicitly
 class Track:
     name: str
     centre_line: np.ndarray  # (N, 2); for a closed track the last point repeats the first

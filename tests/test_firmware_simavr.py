@@ -1,6 +1,12 @@
-"""The real ATmega328P image, run in simavr: pulse widths and frame rate on D9/D10 from
-Timer1, the UART, the 100 ms watchdog, the e-stop pin. Skipped where the simulator is not
-installed (Debian packages simavr and libsimavr-dev)."""
+"""The real ATmega328P image, run in simavr: Timer1's pulses and frame rate on D9/D10, the
+UART, the 100 ms watchdog, the e-stop pin. Skipped where the simulator is not installed
+(Debian packages simavr and libsimavr-dev).
+
+simavr 1.6 times the compare-output pins from the compare registers as they were when the
+timer was last configured, so after a change the pins keep the old width there (the chip
+itself takes the new width from the next frame: OCR1x is double-buffered). The checks read
+the pins for what the timer set-up gives (boot width, frame period) and the OCR1A/OCR1B
+writes for the widths the firmware asks for and when."""
 
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ class Pulse:
 @dataclass(frozen=True)
 class Run:
     pulses: dict[str, list[Pulse]]  # "D9" steering, "D10" throttle
+    compare_us: dict[str, list[tuple[float, int]]]  # "OCR1A"/"OCR1B": (ms, width in us)
     received: list[tuple[float, p.Message]]  # (time of the frame's last byte in ms, message)
 
 
@@ -58,6 +65,7 @@ def simulate(build: Path, schedule: list[tuple[float, str]], duration_ms: int) -
     assert result.returncode == 0, result.stderr
     rising: dict[str, float] = {}
     pulses: dict[str, list[Pulse]] = {"D9": [], "D10": []}
+    compare_us: dict[str, list[tuple[float, int]]] = {"OCR1A": [], "OCR1B": []}
     decoder = p.FrameDecoder()
     received: list[tuple[float, p.Message]] = []
     for line in result.stdout.splitlines():
@@ -69,10 +77,17 @@ def simulate(build: Path, schedule: list[tuple[float, str]], duration_ms: int) -
             elif name in rising:
                 start_us = rising.pop(name)
                 pulses[name].append(Pulse(start_us, at_us - start_us))
+        elif fields[:1] == ["ocr"]:
+            # 0.5 us per Timer1 count. simavr reports both registers when either is written:
+            # keep the changes (from the 1500 us the image boots with).
+            name, width_us = fields[2], int(fields[3]) // 2
+            previous = compare_us[name][-1][1] if compare_us[name] else 1500
+            if width_us != previous:
+                compare_us[name].append((int(fields[1]) / 1e6, width_us))
         elif fields[:1] == ["tx"]:
             for frame in decoder.feed(bytes.fromhex(fields[2])):
                 received.append((int(fields[1]) / 1e6, p.parse_message(frame)))
-    return Run(pulses, received)
+    return Run(pulses, compare_us, received)
 
 
 def widths(run: Run, name: str, start_ms: float, end_ms: float) -> set[int]:
@@ -88,7 +103,7 @@ def test_boots_neutral_at_60_hz(simulator: Path) -> None:
     for name in ("D9", "D10"):
         pulses = run.pulses[name]
         assert len(pulses) >= 6
-        assert {round(pulse.width_us) for pulse in pulses} == {1500}  # from the first frame
+        assert {int(pulse.width_us) for pulse in pulses} == {1500}  # from the first frame
         starts = [pulse.start_us for pulse in pulses]
         periods = {round(b - a) for a, b in zip(starts, starts[1:], strict=False)}
         assert periods <= {16666, 16667}  # 60 Hz, Timer1 at 0.5 us per count
@@ -120,28 +135,32 @@ def test_commands_watchdog_and_estop_on_the_real_image(simulator: Path) -> None:
     ]
     run = simulate(simulator, schedule, duration_ms=460)
 
-    # CONFIG: the new neutral, 50 Hz frames.
-    assert widths(run, "D9", 33, 60) == {1480} and widths(run, "D10", 33, 60) == {1520}
+    # The pins: CONFIG's 50 Hz frame rate took effect.
     starts = [pulse.start_us for pulse in run.pulses["D9"] if 40_000 < pulse.start_us < 160_000]
     assert {round(b - a) for a, b in zip(starts, starts[1:], strict=False)} == {20000}
-    # Driving, to the microsecond.
-    assert widths(run, "D9", 63, 240) == {1250} and widths(run, "D10", 63, 240) == {1700}
-    # The watchdog: the last COMMAND ended arriving at ~161.2 ms (14 bytes at 117647 baud);
-    # every frame that starts from 100 ms later on is neutral.
-    assert widths(run, "D9", 261.3, 320) == {1480} and widths(run, "D10", 261.3, 320) == {1520}
-    # A fresh command with a newer sequence number re-arms it; the e-stop pin overrides it.
-    assert widths(run, "D9", 323, 360) == {1900}
-    assert widths(run, "D9", 361, 412) == {1480}
-    assert widths(run, "D9", 413, 460) == {1100} and widths(run, "D10", 413, 460) == {1900}
+    # Each change of the steering width, when the firmware made it (a frame takes ~1-2 ms
+    # to arrive).
+    changes = run.compare_us["OCR1A"]
+    assert [width for _, width in changes] == [1480, 1250, 1480, 1900, 1480, 1100]
+    config_ms, drive_ms, watchdog_ms, rearm_ms, estop_ms, release_ms = (t for t, _ in changes)
+    assert 30 < config_ms < 33 and 60 < drive_ms < 62
+    # The watchdog: neutral 100 ms after the last COMMAND (sent at 160 ms, so accepted
+    # between 160 and ~162 ms), never sooner; the replay at 300 ms changed nothing.
+    assert 100 <= watchdog_ms - 160 <= 102.5
+    assert 320 < rearm_ms < 322
+    assert 360 <= estop_ms < 360.5  # the pin acts at once; the COMMAND at 362 ms cannot arm
+    assert 410 < release_ms < 412  # releasing the pin alone did not re-arm: the COMMAND did
+    throttle = [width for _, width in run.compare_us["OCR1B"]]
+    assert throttle == [1520, 1700, 1520, 1100, 1520, 1900]
 
     statuses = [(at, m) for at, m in run.received if isinstance(m, p.Status)]
     uptimes = [m.uptime_ms for _, m in statuses]
     assert all(b - a == 20 for a, b in zip(uptimes, uptimes[1:], strict=False))  # fixed rate
     (pong,) = [m for _, m in run.received if isinstance(m, p.Pong)]
     assert pong.host_time_us == 0xABCDEF01 and 200_000 < pong.board_time_us < 203_000
-    timed_out = [m for at, m in statuses if 262 < at < 300]
+    timed_out = [m for _, m in statuses if 262 < m.uptime_ms < 300]
     assert timed_out and all(m.failsafe_reason == p.FailsafeReason.TIMEOUT for m in timed_out)
-    in_estop = [m for at, m in statuses if 363 < at < 400]
+    in_estop = [m for _, m in statuses if 361 < m.uptime_ms < 400]
     assert in_estop and all(m.estop_input and m.failsafe for m in in_estop)
     last = statuses[-1][1]
     assert last.armed and last.configured and last.last_sequence == 7

@@ -302,7 +302,7 @@ CASE_NAMES = [
 
 @pytest.fixture(scope="module")
 def start_up_results(assets, tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple]:
-    """Every start-up case run once as its own mac-run process, four at a time."""
+    """Every start-up case run once as its own mac-run process, two at a time."""
     folder = tmp_path_factory.mktemp("start_up")
     cases = start_up_cases(assets, folder)
     assert sorted(cases) == sorted(CASE_NAMES)
@@ -316,7 +316,7 @@ def start_up_results(assets, tmp_path_factory: pytest.TempPathFactory) -> dict[s
         result = mac_run(*args, "--ticks", "5", timeout=10)
         return result, time.monotonic() - started, read_spy_log(spy)
 
-    with ThreadPoolExecutor(max_workers=4) as pool:
+    with ThreadPoolExecutor(max_workers=2) as pool:
         return dict(zip(CASE_NAMES, pool.map(run_case, CASE_NAMES), strict=True))
 
 

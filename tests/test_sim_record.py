@@ -124,6 +124,24 @@ def test_a_failure_mid_recording_leaves_nothing_behind(tmp_path, monkeypatch) ->
     assert list(tmp_path.iterdir()) == []
 
 
+def test_ctrl_c_keeps_what_was_recorded(tmp_path, monkeypatch) -> None:
+    world = World(load_track("generated"))
+    original = world.render
+    frames = []
+
+    def interrupting_render():
+        if len(frames) == 7:
+            raise KeyboardInterrupt
+        frames.append(1)
+        return original()
+
+    monkeypatch.setattr(world, "render", interrupting_render)
+    summary = record_tub(world, 50, tmp_path / "tub", progress=False)
+    assert summary.interrupted and summary.frames == 7
+    assert len(TubReader(tmp_path / "tub")) == 7
+    assert [path.name for path in tmp_path.iterdir()] == ["tub"]
+
+
 def test_drive_expert_prints_laps_and_writes_the_metrics_document(tmp_path, capsys) -> None:
     out = tmp_path / "expert.json"
     status = main(

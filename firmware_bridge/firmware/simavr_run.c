@@ -14,6 +14,7 @@
 #include <string.h>
 
 #include <avr_ioport.h>
+#include <avr_timer.h>
 #include <avr_uart.h>
 #include <sim_avr.h>
 #include <sim_elf.h>
@@ -32,6 +33,11 @@ static uint64_t nanoseconds(void) { return (uint64_t)avr->cycle * 1000000000ull 
 static void on_pin(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
     printf("pin %" PRIu64 " %s %u\n", nanoseconds(), (const char *)param, value ? 1u : 0u);
+}
+
+static void on_compare(struct avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    printf("ocr %" PRIu64 " %s %u\n", nanoseconds(), (const char *)param, value);
 }
 
 static void on_tx(struct avr_irq_t *irq, uint32_t value, void *param) {
@@ -105,6 +111,10 @@ int main(int argc, char **argv) {
                             on_pin, "D9");
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('B'), IOPORT_IRQ_PIN2),
                             on_pin, "D10");
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('1'), TIMER_IRQ_OUT_PWM0),
+                            on_compare, "OCR1A");
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_TIMER_GETIRQ('1'), TIMER_IRQ_OUT_PWM1),
+                            on_compare, "OCR1B");
     avr_irq_t *estop_pin = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), IOPORT_IRQ_PIN2);
     avr_raise_irq(estop_pin, 1); /* released: the pull-up holds it high */
 
