@@ -101,17 +101,22 @@ def make_loop(model: Path, tub: Path, clock, telemetry: Telemetry | None = None)
 
 
 class AllocationProbe(Telemetry):
-    """Called once per tick: the tracemalloc peak since the previous tick, then reset."""
+    """Called once per tick: the tracemalloc peak since the previous tick, then reset.
+    Stores into preallocated arrays, so the probe itself keeps nothing per tick."""
 
-    def __init__(self) -> None:
-        self.transient: list[int] = []
-        self.current: list[int] = []
+    def __init__(self, capacity: int) -> None:
+        self.transient = np.zeros(capacity, dtype=np.int64)
+        self.current = np.zeros(capacity, dtype=np.int64)
+        self.count = 0
 
     def record(self, record: TickRecord, frame: RgbdFrame | None) -> None:
+        if self.count == len(self.current):
+            return
         current, peak = tracemalloc.get_traced_memory()
-        if self.current:
-            self.transient.append(peak - self.current[-1])
-        self.current.append(current)
+        self.current[self.count] = current
+        if self.count:
+            self.transient[self.count] = peak - self.current[self.count - 1]
+        self.count += 1
         tracemalloc.reset_peak()
 
 
@@ -127,21 +132,21 @@ def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
         with_tub = make_loop(model, tub, VirtualClock(), telemetry).run(ticks=1_000)
     results["overhead_with_telemetry_ms"] = with_tub.overhead_ms.to_dict()
     results["telemetry_ms"] = with_tub.telemetry_ms.to_dict()
-    probe = AllocationProbe()
+    probe = AllocationProbe(capacity=600)
     loop = make_loop(model, tub, VirtualClock(), probe)
     loop.run(ticks=50)  # warm every code path first
-    probe.transient.clear()
-    probe.current.clear()
+    probe.count = 0
     tracemalloc.start()
     try:
         loop.run(ticks=500)
     finally:
         tracemalloc.stop()
-    steady = probe.current[50:]  # after the first ticks settle
-    results["retained_bytes_per_tick"] = round((steady[-1] - steady[0]) / (len(steady) - 1), 1)
+    steady = probe.current[50 : probe.count]  # after the first ticks settle
+    transient = probe.transient[1 : probe.count]
+    results["retained_bytes_per_tick"] = round(float(steady[-1] - steady[0]) / (len(steady) - 1), 1)
     results["transient_bytes_per_tick"] = {
-        "p50": int(np.percentile(probe.transient, 50)),
-        "max": int(np.max(probe.transient)),
+        "p50": int(np.percentile(transient, 50)),
+        "max": int(np.max(transient)),
     }
     return results
 

@@ -6,7 +6,8 @@ For each pilot it exports the window form (`export.onnx_export.export_onnx`) and
 form (`export.stream_export.export_stream`) of the same randomly initialised network, loads
 both through the runtime (`mac_runtime.policy.load_pilot`, which picks `OnnxPilot` or
 `StreamPilot` from the contract) and times one tick the way the loop runs it: `push(frame)`
-(preprocessing a new RGB-D frame) then `infer()`. Rows:
+(preprocessing a new RGB-D frame) then `infer()`, the two forms taking turns tick by tick so
+that other load on the machine slows both alike. Rows:
 
 - rnn_lstm, rnn_gru at T = 3: window = DonkeyCar's rerun of all T frames; stream = one frame
   through the encoder, the recurrent head over the cached features.
@@ -15,8 +16,10 @@ both through the runtime (`mac_runtime.policy.load_pilot`, which picks `OnnxPilo
 - cnn3d_causal, cnn3d_res_causal with a head over T time steps (window seq_len = T + R - 1):
   the causal window and its exact stream form.
 
-The ratio column is window / stream of the same network; for the causal CNNs the table also
-gives DonkeyCar's cnn3d at the same T over the causal stream. Targets (issue): >= 2.5x for
+The ratio column is window / stream of the same network (medians), `best` the same for the
+fastest ticks (least disturbed by other processes); for the causal CNNs the table also gives
+DonkeyCar's cnn3d at the same T over the causal stream. Targets are checked on the lower of
+the two ratios. Targets (issue): >= 2.5x for
 the RNN at T = 3 and >= 10x for a 3D CNN at T = 20.
 """
 
@@ -40,7 +43,7 @@ from mac_runtime.contract import ModelContract
 from mac_runtime.messages import RgbdFrame
 from mac_runtime.policy import Pilot, load_pilot
 from training.architectures import build_model, count_macs, count_parameters
-from training.causal import DEFAULT_RECEPTIVE_FIELD
+from training.causal import seq_len_for_head_steps
 from training.checkpoint import contract_draft
 
 RNN_SEQ_LENS = (3,)
@@ -55,12 +58,18 @@ class Row:
     window_frames: int
     window_ms: float
     stream_ms: float | None
+    window_best_ms: float
+    stream_best_ms: float | None
     window_macs: int
     stream_macs: int | None
 
     @property
     def ratio(self) -> float | None:
         return None if self.stream_ms is None else self.window_ms / self.stream_ms
+
+    @property
+    def best_ratio(self) -> float | None:
+        return None if self.stream_best_ms is None else self.window_best_ms / self.stream_best_ms
 
 
 def _frames(count: int, height: int, width: int, seed: int = 0) -> list[RgbdFrame]:
@@ -76,8 +85,13 @@ def _frames(count: int, height: int, width: int, seed: int = 0) -> list[RgbdFram
     ]
 
 
-def time_pilot(pilot: Pilot, frames: list[RgbdFrame], ticks: int) -> float:
-    """Median ms of push(new frame) + infer() once the pilot is ready."""
+def time_pilots(
+    pilots: list[Pilot], frames: list[RgbdFrame], ticks: int
+) -> list[tuple[float, float]]:
+    """(median ms, fastest ms) of push(new frame) + infer() per pilot once ready. The pilots
+    take turns tick by tick, so a busy machine slows them alike; the fastest tick is the one
+    least disturbed by other processes (a long window tick is preempted more often than a
+    short stream tick, which inflates median ratios on a shared machine)."""
     index = 0
 
     def next_frame() -> RgbdFrame:
@@ -87,18 +101,20 @@ def time_pilot(pilot: Pilot, frames: list[RgbdFrame], ticks: int) -> float:
         index += 1
         return RgbdFrame(index, index * 50_000_000, image.rgb, image.depth)
 
-    while not pilot.ready:
-        pilot.push(next_frame())
-    timings = []
+    for pilot in pilots:
+        while not pilot.ready:
+            pilot.push(next_frame())
+    timings: list[list[int]] = [[] for _ in pilots]
     for tick in range(ticks + 5):
         frame = next_frame()
-        start = time.perf_counter_ns()
-        pilot.push(frame)
-        pilot.infer()
-        elapsed = time.perf_counter_ns() - start
-        if tick >= 5:  # the first ticks pay for the session's first allocations
-            timings.append(elapsed)
-    return float(np.median(timings)) / 1e6
+        for pilot, samples in zip(pilots, timings, strict=True):
+            start = time.perf_counter_ns()
+            pilot.push(frame)
+            pilot.infer()
+            elapsed = time.perf_counter_ns() - start
+            if tick >= 5:  # the first ticks pay for the session's first allocations
+                samples.append(elapsed)
+    return [(float(np.median(samples)) / 1e6, min(samples) / 1e6) for samples in timings]
 
 
 def measure(arch: str, steps: int, seq_len: int, options: argparse.Namespace, workdir: Path) -> Row:
@@ -117,46 +133,71 @@ def measure(arch: str, steps: int, seq_len: int, options: argparse.Namespace, wo
         latency_runs=1,
     )
     frames = _frames(8, options.height, options.width)
-    window_pilot = load_pilot(window_path, threads=options.threads)
-    window_ms = time_pilot(window_pilot, frames, options.ticks)
+    pilots = [load_pilot(window_path, threads=options.threads)]
     stream_ms = stream_macs = None
-    if not arch == "cnn3d":
+    if arch != "cnn3d":
         exported = export_stream(model, contract, random_count=1, extra_ticks=2)
         stream_path = workdir / f"{arch}_{seq_len}_stream.onnx"
         stream_path.write_bytes(exported.onnx_bytes)
-        stream_pilot = load_pilot(stream_path, threads=options.threads)
-        stream_ms = time_pilot(stream_pilot, frames, options.ticks)
+        pilots.append(load_pilot(stream_path, threads=options.threads))
         stream_macs = exported.stream_macs
-    return Row(arch, steps, seq_len, window_ms, stream_ms, window_macs, stream_macs)
+    measured = time_pilots(pilots, frames, options.ticks)
+    window_ms, window_best_ms = measured[0]
+    stream_best_ms = None
+    if len(measured) > 1:
+        stream_ms, stream_best_ms = measured[1]
+    return Row(
+        arch,
+        steps,
+        seq_len,
+        window_ms,
+        stream_ms,
+        window_best_ms,
+        stream_best_ms,
+        window_macs,
+        stream_macs,
+    )
 
 
 def table(rows: list[Row], threads: int) -> str:
     lines = [
-        f"per-tick latency (push + infer), batch 1, onnxruntime {threads} thread(s), median",
+        f"per-tick latency (push + infer), batch 1, onnxruntime {threads} thread(s): median "
+        "ms and ratio, and the ratio of the fastest ticks",
         f"{'pilot':<17} {'T':>3} {'frames':>6} {'window ms':>10} {'stream ms':>10} "
-        f"{'ratio':>7} {'window MMAC':>12} {'stream MMAC':>12} {'MAC ratio':>9}",
+        f"{'ratio':>7} {'best':>7} {'window MMAC':>12} {'stream MMAC':>12} {'MAC ratio':>9}",
     ]
     donkey = {row.steps: row for row in rows if row.arch == "cnn3d"}
     for row in rows:
         stream_ms = "-" if row.stream_ms is None else f"{row.stream_ms:.3f}"
         ratio = "-" if row.ratio is None else f"{row.ratio:.1f}x"
+        best = "-" if row.best_ratio is None else f"{row.best_ratio:.1f}x"
         stream_macs = "-" if row.stream_macs is None else f"{row.stream_macs / 1e6:.1f}"
         mac_ratio = "-" if row.stream_macs is None else f"{row.window_macs / row.stream_macs:.1f}x"
         lines.append(
             f"{row.arch:<17} {row.steps:>3} {row.window_frames:>6} {row.window_ms:>10.3f} "
-            f"{stream_ms:>10} {ratio:>7} {row.window_macs / 1e6:>12.1f} {stream_macs:>12} "
-            f"{mac_ratio:>9}"
+            f"{stream_ms:>10} {ratio:>7} {best:>7} {row.window_macs / 1e6:>12.1f} "
+            f"{stream_macs:>12} {mac_ratio:>9}"
         )
     comparisons = [
         f"  {row.arch} stream vs DonkeyCar cnn3d window at T={row.steps}: "
-        f"{donkey[row.steps].window_ms / row.stream_ms:.1f}x"
+        f"{donkey[row.steps].window_ms / row.stream_ms:.1f}x median, "
+        f"{donkey[row.steps].window_best_ms / row.stream_best_ms:.1f}x fastest ticks"
         for row in rows
         if row.arch.endswith("_causal") and row.steps in donkey and row.stream_ms
     ]
     if comparisons:
         lines += ["", "causal stream vs the DonkeyCar 3D CNN a car runs today:", *comparisons]
-    rnn = [row.ratio for row in rows if row.arch.startswith("rnn") and row.steps == 3]
-    cnn = [row.ratio for row in rows if row.arch.endswith("_causal") and row.steps == 20]
+    # Targets on the lower of the two ratios, so machine noise cannot pass them.
+    rnn = [
+        min(row.ratio, row.best_ratio)
+        for row in rows
+        if row.arch.startswith("rnn") and row.steps == 3 and row.ratio and row.best_ratio
+    ]
+    cnn = [
+        min(row.ratio, row.best_ratio)
+        for row in rows
+        if row.arch.endswith("_causal") and row.steps == 20 and row.ratio and row.best_ratio
+    ]
     lines.append("")
     if rnn:
         verdict = "met" if min(rnn) >= TARGETS["rnn"] else "NOT met"
@@ -185,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     for steps in head_steps:
         jobs.append(("cnn3d", steps, steps))
         for arch in ("cnn3d_causal", "cnn3d_res_causal"):
-            jobs.append((arch, steps, steps + DEFAULT_RECEPTIVE_FIELD - 1))
+            jobs.append((arch, steps, seq_len_for_head_steps(steps)))
     rows = []
     with tempfile.TemporaryDirectory(prefix="mac-stream-bench-") as workdir:
         for arch, steps, seq_len in tqdm(jobs, desc="pilots", file=sys.stderr):

@@ -1,7 +1,7 @@
 """`mac-export`: a trained checkpoint (or an untrained architecture) -> ONNX for the car.
 
     mac-export model.pt [-o model.onnx] [--opset N] [--atol 1e-4] [--dynamic-batch]
-               [--sample-data TUB] [--trust-pickle]
+               [--sample-data TUB] [--trust-pickle] [--mode window|stream]
     mac-export --arch NAME [--seq-len T] [--channels rgbd|rgb] --untrained -o probe.onnx
 
 Every problem with the input is one line `error: ...` on stderr and exit status 2, and no
@@ -27,6 +27,7 @@ from export.onnx_export import (
     file_sha256,
     sample_windows_from_tub,
 )
+from export.stream_export import export_stream_file, stream_summary
 from mac_runtime.contract import CHANNEL_SETS, ContractError, ModelContract
 from mac_runtime.errors import UserError, cli_errors
 from training.architectures import (
@@ -85,6 +86,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads for timing")
     parser.add_argument(
+        "--mode",
+        choices=("window", "stream"),
+        default="window",
+        help="window: all T frames each tick; stream: one frame per tick, state carried "
+        "(rnn_* and *_causal; docs/streaming.md)",
+    )
+    parser.add_argument(
         "--latency-runs", type=int, default=20, help="timed onnxruntime runs for the summary"
     )
     untrained = parser.add_argument_group("untrained probe (check latency before training)")
@@ -132,6 +140,8 @@ def _check_options(options: argparse.Namespace) -> None:
         raise UserError(f"--latency-runs {options.latency_runs}: must be >= 1")
     if options.threads < 1:
         raise UserError(f"--threads {options.threads}: must be >= 1")
+    if options.mode == "stream" and options.dynamic_batch:
+        raise UserError("--dynamic-batch applies to --mode window; a stream graph runs at batch 1")
 
 
 def _from_checkpoint(
@@ -232,6 +242,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         model, contract, provenance, output, source = _from_checkpoint(options)
     else:
         model, contract, provenance, output, source = _untrained(options)
+    if options.mode == "stream":
+        streamed = export_stream_file(
+            model,
+            contract,
+            output,
+            opset=options.opset,
+            atol=options.atol,
+            sample_tub=options.sample_data,
+            provenance=provenance,
+            latency_threads=options.threads,
+            source=source,
+        )
+        print(stream_summary(streamed, options.atol))
+        return 0
     sample = ()
     if options.sample_data is not None:
         sample = sample_windows_from_tub(options.sample_data, contract.input)

@@ -39,7 +39,7 @@ import onnxruntime
 import torch
 from torch import nn
 
-from export.onnx_export import EXPORTER, sample_windows_from_tub
+from export.onnx_export import DEFAULT_OPSET, EXPORTER, sample_windows_from_tub
 from mac_runtime.contract import (
     CONTRACT_KEY,
     ContractError,
@@ -54,7 +54,6 @@ from training.causal import CausalCnn3dPilot
 
 FRAME_INPUT = "frame"
 NEXT_SUFFIX = "_next"
-DEFAULT_OPSET = 17
 # The equality bound for stream vs window (docs/streaming.md).
 DEFAULT_STREAM_ATOL = 1e-5
 DEFAULT_RANDOM_SEQUENCES = 2

@@ -100,7 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         raise UserError(f"--duration {args.duration}: need > 0")
     config = build_config(args.config, args)
     summary_path = _check_summary_path(args.summary)
-    return drive(config, args.ticks, args.duration, summary_path, args.quiet, started_ns)
+    try:
+        return drive(config, args.ticks, args.duration, summary_path, args.quiet, started_ns)
+    except KeyboardInterrupt:  # Ctrl-C before the loop's own handlers are in place
+        raise UserError("interrupted during start-up; nothing was driven") from None
 
 
 def drive(

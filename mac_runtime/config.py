@@ -234,7 +234,11 @@ def _parse_flag_value(spec: Field, text: Any) -> Any:
 def add_config_flags(parser: argparse.ArgumentParser) -> None:
     """One flag per field of FIELDS (default: not given, so car.toml's value stands)."""
     groups: dict[str, argparse._ArgumentGroup] = {}
+    section_defaults = {section: cls() for section, cls in SECTIONS.items()}
     for spec in FIELDS:
+        default = getattr(section_defaults[spec.section], spec.key)
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else str(default)
+        help_text = f"{spec.help} (default: {shown})" if shown else spec.help
         group = groups.setdefault(
             spec.section, parser.add_argument_group(f"[{spec.section}] (car.toml section)")
         )
@@ -244,14 +248,14 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
                 dest=spec.dest,
                 action=argparse.BooleanOptionalAction,
                 default=None,
-                help=spec.help,
+                help=help_text,
             )
         else:
             group.add_argument(
                 spec.flag_name,
                 dest=spec.dest,
                 default=None,
-                help=spec.help,
+                help=help_text,
                 choices=spec.choices or None,
                 metavar=spec.key.upper() if not spec.choices else None,
             )

@@ -15,7 +15,8 @@ Policies (documented in docs/streaming.md, tested in tests/test_streaming.py):
   advances the state.
 - Repeated frame (no new camera frame this tick, the same frame object pushed again):
   handled as the window pilot handles it, as one more time-step of the same frame, so the
-  stream's output stays equal to the window's.
+  stream's output stays equal to the window's. A new frame object with the same sequence
+  number is preprocessed again and taken as a time-step too, as the window pilot does.
 - Gap: a frame whose sequence number is not the previous pushed frame's + 1 .. +
   `max_sequence_step` (frames dropped, or the source restarted and counts from 0 again)
   resets the state first: it holds frames that are no longer the recent past. The default
@@ -32,7 +33,8 @@ Policies (documented in docs/streaming.md, tested in tests/test_streaming.py):
 - An exception from onnxruntime resets the state (the frame is lost, so the state no longer
   holds the recent past) and propagates; the governor turns it into neutral.
 
-Torch-free: sessions come only from `mac_runtime.onnx_session.create_session`.
+Torch-free. It creates no session itself: `mac_runtime.policy.load_pilot` builds one with
+`mac_runtime.onnx_session.create_session` and picks this class for stream contracts.
 """
 
 from __future__ import annotations
@@ -201,9 +203,10 @@ class StreamPilot(Pilot):
             self._pending = True
             self._pushed += 1
             return
-        if self._last_sequence is not None and not (
-            0 < frame.sequence - self._last_sequence <= self.max_sequence_step
-        ):
+        step = None if self._last_sequence is None else frame.sequence - self._last_sequence
+        # step 0: the same frame again as a new object (a source that re-creates it): a new
+        # time-step of the same picture, as the window pilot takes it, not a gap.
+        if step is not None and step != 0 and not 0 < step <= self.max_sequence_step:
             self.gap_resets += 1
             self.reset()
         if self.requires_depth and frame.depth is None:

@@ -34,21 +34,18 @@ def small_kwargs(name: str) -> dict:
     return {"height": 96, "width": 128} if name == "cnn3d_res_plus" else dict(SMALL)
 
 
+PAPER_MODELS = ("rnn_lstm", "rnn_gru", "cnn3d", "cnn3d_res", "cnn3d_res_minus", "cnn3d_res_plus")
+
+
 def test_registry_names_the_paper_models() -> None:
-    assert set(ARCHITECTURES) >= {
-        "rnn_lstm",
-        "rnn_gru",
-        "cnn3d",
-        "cnn3d_res",
-        "cnn3d_res_minus",
-        "cnn3d_res_plus",
-    }
+    assert set(ARCHITECTURES) >= set(PAPER_MODELS)
     for name in ("rnn_lstm", "rnn_gru"):
         assert (arch_info(name).layout, arch_info(name).optimiser) == ("NTCHW", "rmsprop")
     for name in ("cnn3d", *RESIDUAL):
         assert (arch_info(name).layout, arch_info(name).optimiser) == ("NCTHW", "adam")
     # DonkeyCar's config template: SEQUENCE_LENGTH = 3.
-    assert {info.default_seq_len for info in ARCHITECTURES.values()} == {3}
+    # (Other modules may register more architectures, with their own defaults.)
+    assert {arch_info(name).default_seq_len for name in PAPER_MODELS} == {3}
 
 
 def test_unknown_architecture_is_a_user_error_listing_the_choices() -> None:

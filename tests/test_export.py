@@ -421,3 +421,28 @@ def test_contract_key_is_the_runtimes(tmp_path: Path, capsys: pytest.CaptureFixt
     assert run_export(args, capsys)[0] == 0
     keys = [entry.key for entry in onnx.load(output).metadata_props]
     assert keys == [CONTRACT_KEY]
+
+
+def test_checkpoint_contract_must_describe_its_network(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = tmp_path / "good.pt"
+    write_checkpoint(good, "cnn3d", **SMALL)
+    document = torch.load(good, weights_only=True)
+    document["contract"] = contract_draft("cnn3d", {"channels": 3, **SMALL}, channels="rgb")
+    bad = tmp_path / "model.pt"
+    torch.save(document, bad)
+    assert_refused([str(bad)], capsys, tmp_path, "does not match the network's")
+    document["contract"] = {"format": 1}
+    torch.save(document, bad)
+    assert_refused([str(bad)], capsys, tmp_path, "checkpoint contract")
+
+
+def test_trusted_pickle_of_a_foreign_module_is_still_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pickled = tmp_path / "model.pt"
+    torch.save(torch.nn.Linear(3, 2), pickled)
+    assert_refused(
+        [str(pickled), "--trust-pickle"], capsys, tmp_path, "not built by training.architectures"
+    )

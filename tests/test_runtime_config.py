@@ -51,9 +51,21 @@ def test_flags_override_the_file(tmp_path: Path) -> None:
     config = build_config(
         EXAMPLE,
         flags(
-            "--model", "m.onnx", "--latency-ms", "25", "--throttle-max", "0.3",
-            "--providers", "CUDAExecutionProvider,CPUExecutionProvider", "--cpu-affinity",
-            "1,2", "--resize", "--start-policy", "pad", "--telemetry", "",
+            "--model",
+            "m.onnx",
+            "--latency-ms",
+            "25",
+            "--throttle-max",
+            "0.3",
+            "--providers",
+            "CUDAExecutionProvider,CPUExecutionProvider",
+            "--cpu-affinity",
+            "1,2",
+            "--resize",
+            "--start-policy",
+            "pad",
+            "--telemetry",
+            "",
         ),
     )
     assert config.model.path == "m.onnx"  # flags: relative to the current folder
@@ -117,8 +129,10 @@ def test_contract_overrides_inline_and_from_a_file(tmp_path: Path) -> None:
     assert inline.contract_overrides() == {"input": {"width": 8}}
     document = tmp_path / "contract.json"
     document.write_text('{"mode": "window"}')
-    path = write(tmp_path, "[model]\npath = 'm.onnx'\ncontract = 'contract.json'\n"
-                 "[source]\nurl = 'camera:0'\n")
+    path = write(
+        tmp_path,
+        "[model]\npath = 'm.onnx'\ncontract = 'contract.json'\n[source]\nurl = 'camera:0'\n",
+    )
     assert build_config(path, None).contract_overrides() == {"mode": "window"}
     with pytest.raises(UserError, match="not valid JSON"):
         build_config(None, flags("--model", "m", "--source", "x:", "--contract", "{nope"))

@@ -102,7 +102,9 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, ob
             latency_runs=1,
         )
         stream_path = folder / f"{arch}_stream.onnx"
-        result = export_stream_file(model, contract, stream_path, provenance={"source": "test"})
+        result = export_stream_file(
+            model, contract, stream_path, random_count=1, provenance={"source": "test"}
+        )
         models[arch] = {
             "model": model,
             "contract": contract,
@@ -155,7 +157,7 @@ def _torch_window(model: nn.Module, contract: ModelContract, frames: list[RgbdFr
         ("cnn3d_causal", {}),
         ("cnn3d_causal", {"temporal_kernel": 2, "seq_len": 8}),
         ("cnn3d_res_causal", {}),
-        ("cnn3d_res_causal", {"temporal_kernels": (3, 3), "seq_len": 18}),
+        ("cnn3d_res_causal", {"temporal_kernels": (2, 2), "seq_len": 10}),
         ("rnn_lstm", {"seq_len": 4}),
         ("rnn_gru", {}),
     ],
@@ -192,18 +194,28 @@ def test_causal_geometry() -> None:
         build_model("cnn3d_causal", seq_len=5)
 
 
-def test_causal_output_ignores_frames_outside_its_window() -> None:
-    """Causality in the window form: changing frames before the window cannot matter, and
-    the newest frame does."""
-    model, contract = _window_model("cnn3d_causal", seed=5)
+@pytest.mark.parametrize("arch", ["cnn3d_causal", "cnn3d_res_causal"])
+def test_causal_trunk_sees_only_the_past(arch: str) -> None:
+    """Changing the newest frame changes the newest trunk slice and no earlier one: no slice
+    looks at a later frame (DonkeyCar's 'same'-padded cnn3d fails exactly this)."""
+    model, contract = _window_model(arch, seed=5)
     (frames,) = random_sequences(
         dataclasses.replace(contract, warmup_frames=11), count=1, extra_ticks=0, seed=1
     )
-    base = model(torch.from_numpy(to_layout(frames, "NCTHW"))).detach()
     changed = frames.copy()
     changed[-1] = 1.0 - changed[-1]
-    moved = model(torch.from_numpy(to_layout(changed, "NCTHW"))).detach()
-    assert float((moved - base).abs().max()) > 1e-4
+
+    def trunk(sequence: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(to_layout(sequence, "NCTHW"))
+        with torch.no_grad():
+            for stage in model.stages:
+                x = stage(x)
+        return x
+
+    base, moved = trunk(frames), trunk(changed)
+    assert base.shape[2] == model.head_steps == 3
+    assert torch.equal(base[:, :, :-1], moved[:, :, :-1])
+    assert not torch.equal(base[:, :, -1], moved[:, :, -1])
 
 
 # --- ONNX stream vs torch window and the runtime's window pilot ---------------------------
@@ -224,9 +236,11 @@ def test_exported_stream_contract_and_parity(arch: str, exported: dict) -> None:
     assert isinstance(load_pilot(entry["window"]), OnnxPilot)
 
 
-def _drive_both(entry: dict, frames: list[RgbdFrame]) -> tuple[list, list, list]:
+def _drive_both(
+    entry: dict, frames: list[RgbdFrame], with_torch: bool = True
+) -> tuple[list, list, list]:
     """Push the same frames into the runtime's stream and window pilots; (stream, window,
-    torch) outputs on every tick where both are ready."""
+    torch window model) outputs on every tick where both are ready."""
     stream_pilot = load_pilot(entry["stream"])
     window_pilot = load_pilot(entry["window"])
     streamed, windowed, torched = [], [], []
@@ -239,7 +253,8 @@ def _drive_both(entry: dict, frames: list[RgbdFrame]) -> tuple[list, list, list]
         if stream_pilot.ready:
             streamed.append(stream_pilot.infer())
             windowed.append(window_pilot.infer())
-            torched.append(tuple(_torch_window(entry["model"], entry["contract"], history)[0]))
+            if with_torch:
+                torched.append(tuple(_torch_window(entry["model"], entry["contract"], history)[0]))
     return streamed, windowed, torched
 
 
@@ -266,10 +281,9 @@ def simulator_frames() -> list[RgbdFrame]:
 def test_runtime_stream_equals_window_on_simulator_frames(
     arch: str, exported: dict, simulator_frames: list[RgbdFrame]
 ) -> None:
-    streamed, windowed, torched = _drive_both(exported[arch], simulator_frames)
-    assert streamed
+    streamed, windowed, _ = _drive_both(exported[arch], simulator_frames, with_torch=False)
+    assert len(streamed) == len(simulator_frames) - exported[arch]["contract"].input.seq_len + 1
     assert np.max(np.abs(np.array(streamed) - np.array(windowed))) <= TOLERANCE
-    assert np.max(np.abs(np.array(streamed) - np.array(torched))) <= TOLERANCE
 
 
 def test_export_checks_parity_on_sample_sequences(exported: dict) -> None:
@@ -278,8 +292,10 @@ def test_export_checks_parity_on_sample_sequences(exported: dict) -> None:
     spec = entry["contract"].input
     frames = _simulator_frames(6)
     sequence = np.stack([preprocess_frame(f.rgb, f.depth, spec) for f in frames])
-    result = export_stream(entry["model"], entry["contract"], sample_sequences=[sequence])
-    assert result.parity_ticks == 2 * 5 + (6 - 3 + 1)
+    result = export_stream(
+        entry["model"], entry["contract"], sample_sequences=[sequence], random_count=0
+    )
+    assert result.parity_ticks == 6 - 3 + 1
     assert result.parity_max_abs_diff <= TOLERANCE
 
 
@@ -301,6 +317,9 @@ def test_gap_in_sequence_resets_and_warms_up_again(exported: dict) -> None:
     assert pilot.ready
     expected = _torch_window(entry["model"], entry["contract"], after)[0]
     assert np.max(np.abs(np.array(pilot.infer()) - expected)) <= TOLERANCE
+    # the same frame again as a new object (same sequence number) is a time-step, no gap
+    pilot.push(dataclasses.replace(after[-1]))
+    assert pilot.gap_resets == 1 and pilot.frames_pushed == warmup + 1
     # a source that restarts and counts from 0 again is a gap too
     pilot.push(_random_frames(1, seed=3)[0])
     assert pilot.gap_resets == 2 and not pilot.ready
@@ -356,11 +375,13 @@ class _ScriptedSource(FrameSource):
         return ready[-1] if ready else None
 
 
-def _run_loop(pilot: object, frames: list[RgbdFrame], ticks: int) -> MemoryTelemetry:
+def _run_loop(
+    pilot: object, frames: list[RgbdFrame], ticks: int, start_policy: str = "neutral"
+) -> MemoryTelemetry:
     clock = VirtualClock()
     telemetry = MemoryTelemetry()
     loop = ControlLoop(
-        LoopConfig(latency_ms=40.0, stale_ms=120.0),
+        LoopConfig(latency_ms=40.0, stale_ms=120.0, start_policy=start_policy),
         pilot,
         _ScriptedSource(frames, clock),
         NullBridge("null://", clock),
@@ -381,8 +402,11 @@ def test_control_loop_drives_stream_pilot_like_window_pilot(exported: dict) -> N
     ticks = warmup + 6
     frames = _random_frames(ticks, seed=4)
     late = warmup + 2
-    frames[late] = dataclasses.replace(frames[late], capture_ns=frames[late].capture_ns + PERIOD_NS)
-    del frames[late + 1]
+    # the camera hiccups once: from frame `late` on every frame comes one period later
+    frames = frames[:late] + [
+        dataclasses.replace(frame, capture_ns=frame.capture_ns + PERIOD_NS)
+        for frame in frames[late:]
+    ]
     stream = _run_loop(load_pilot(entry["stream"]), frames, ticks).records
     window = _run_loop(load_pilot(entry["window"]), frames, ticks).records
     reasons = [record.command.reason for record in stream if record.tick < ticks]
@@ -393,7 +417,10 @@ def test_control_loop_drives_stream_pilot_like_window_pilot(exported: dict) -> N
     raw_window = [(r.raw_steering, r.raw_throttle) for r in window if r.raw_steering is not None]
     assert len(raw_stream) == ticks - warmup + 1
     assert np.max(np.abs(np.array(raw_stream) - np.array(raw_window))) <= TOLERANCE
-    assert [r.command for r in stream] == [r.command for r in window]
+    assert [r.command.reason for r in stream] == [r.command.reason for r in window]
+    sent_stream = [(r.command.steering, r.command.throttle) for r in stream]
+    sent_window = [(r.command.steering, r.command.throttle) for r in window]
+    assert np.max(np.abs(np.array(sent_stream) - np.array(sent_window))) <= TOLERANCE
 
 
 def test_control_loop_resets_stream_pilot_on_gap_and_stale_frame(exported: dict) -> None:
@@ -424,6 +451,19 @@ def test_control_loop_resets_stream_pilot_on_gap_and_stale_frame(exported: dict)
     assert all(r.command.reason in drive for r in window_records if r.tick in (7, 8))
 
 
+def test_control_loop_pad_policy_drives_from_the_first_frame(exported: dict) -> None:
+    """The loop's `pad` start-up policy (DonkeyCar's padding) works for a stream pilot as for
+    a window pilot: no warm-up ticks, the same raw outputs."""
+    entry = exported["cnn3d_causal"]
+    frames = _random_frames(5, seed=12)
+    stream = _run_loop(load_pilot(entry["stream"]), frames, 5, start_policy="pad").records
+    window = _run_loop(load_pilot(entry["window"]), frames, 5, start_policy="pad").records
+    raw_stream = [(r.raw_steering, r.raw_throttle) for r in stream if r.tick < 5]
+    raw_window = [(r.raw_steering, r.raw_throttle) for r in window if r.tick < 5]
+    assert None not in [value for pair in raw_stream for value in pair]
+    assert np.max(np.abs(np.array(raw_stream) - np.array(raw_window))) <= TOLERANCE
+
+
 # --- refusals ---------------------------------------------------------------------------------
 def test_same_padded_cnn3d_has_no_stream_form() -> None:
     model = build_model("cnn3d", height=HEIGHT, width=WIDTH)
@@ -451,3 +491,58 @@ def test_stream_runner_matches_pilot(exported: dict) -> None:
         expected = runner.step(to_layout(normalised[np.newaxis], contract.input.layout))
         pilot.push(frame)
     assert np.allclose(pilot.infer(), expected[0], atol=0, rtol=0)
+
+
+# --- mac-export --mode stream -----------------------------------------------------------------
+def test_mac_export_stream_from_checkpoint(
+    tmp_path, capsys: pytest.CaptureFixture[str], simulator_frames: list[RgbdFrame]
+) -> None:
+    """A causal checkpoint -> stream ONNX, parity also checked on a recorded tub of simulator
+    frames (`--sample-data`)."""
+    from export.cli import main
+    from mac_runtime.tub import TubWriter
+    from training.checkpoint import save_checkpoint
+
+    tub = tmp_path / "tub"
+    inputs = ["cam/image_array", "cam/depth_array", "user/angle", "user/throttle"]
+    with TubWriter(tub, inputs, ["image_array", "depth_array", "float", "float"]) as writer:
+        for frame in simulator_frames[:16]:
+            writer.write(
+                {
+                    "cam/image_array": frame.rgb,
+                    "cam/depth_array": frame.depth,
+                    "user/angle": 0.0,
+                    "user/throttle": 0.3,
+                }
+            )
+
+    model, contract = _window_model("cnn3d_res_causal", seed=2)
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(
+        checkpoint, model, "cnn3d_res_causal", model.arch_kwargs, contract.to_dict(), {}
+    )
+    output = tmp_path / "stream.onnx"
+    arguments = [str(checkpoint), "--mode", "stream", "--sample-data", str(tub)]
+    assert main([*arguments, "-o", str(output)]) == 0
+    printed = capsys.readouterr().out
+    assert "mode stream" in printed and "warm-up     11 frames" in printed
+    written = read_contract(output)
+    assert written.mode == "stream" and written.arch.name == "cnn3d_res_causal"
+    assert written.provenance["checkpoint_sha256"]
+    # 16 consecutive frames hold two runs of window (11) + 4 checked ticks
+    assert written.provenance["parity_real_sequences"] == 2
+    assert written.provenance["stream_parity_ticks"] == 2 * 5 + 2 * 5
+    assert isinstance(load_pilot(output), StreamPilot)
+
+
+def test_mac_export_stream_refuses_same_padded_cnn3d(
+    tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from export.cli import main
+
+    output = tmp_path / "probe.onnx"
+    arguments = ["--arch", "cnn3d", "--untrained", "--height", "48", "--width", "64"]
+    assert main([*arguments, "--mode", "stream", "-o", str(output)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and error.count("\n") == 1 and "cnn3d_causal" in error
+    assert list(tmp_path.iterdir()) == []

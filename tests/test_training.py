@@ -18,6 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mac_runtime.contract import make_input_spec
+from mac_runtime.errors import UserError
 from mac_runtime.preprocess import preprocess_frame
 from mac_runtime.tub import IMAGE_KEY, TubReader
 from training import cli
@@ -120,9 +121,7 @@ def test_a_record_without_a_label_is_named(tmp_path: Path) -> None:
 
     with TubWriter(tmp_path / "tub", [IMAGE_KEY, "user/angle"], ["image_array", "float"]) as w:
         w.write({IMAGE_KEY: np.zeros((HEIGHT, WIDTH, 3), np.uint8), "user/angle": 0.1})
-    with pytest.raises(
-        train_module.UserError, match=r"tub: record 0 has no numeric 'user/throttle'"
-    ):
+    with pytest.raises(UserError, match=r"tub: record 0 has no numeric 'user/throttle'"):
         scan_tubs([tmp_path / "tub"], need_depth=False)
 
 
@@ -389,7 +388,7 @@ def test_a_failure_while_writing_leaves_nothing(
     config = TrainConfig(
         data=[rgbd_tub], arch="cnn3d", out=tmp_path / "m.pt", epochs=1, batch_size=64, **SMALL
     )
-    with pytest.raises(train_module.UserError, match="cannot write training outputs"):
+    with pytest.raises(UserError, match="cannot write training outputs"):
         train(config)
     assert outputs(tmp_path) == []
 
@@ -432,3 +431,21 @@ def test_missing_tub_and_unwritable_output(
     target = tmp_path / "missing_folder" / "m.pt"
     assert cli.main(["--data", str(rgbd_tub), "--arch", "cnn3d", "--out", str(target)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_ctrl_c_writes_nothing_and_restores_torch_settings(
+    rgbd_tub: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def interrupted(*args: object) -> float:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "evaluate", interrupted)
+    threads_before = torch.get_num_threads()
+    code = cli.main(
+        ["--data", str(rgbd_tub), "--arch", "cnn3d", "--out", str(tmp_path / "m.pt"), "--quiet"]
+        + ["--height", str(HEIGHT), "--width", str(WIDTH), "--threads", "1"]
+    )
+    assert code == cli.EXIT_INTERRUPTED
+    assert outputs(tmp_path) == []
+    assert torch.get_num_threads() == threads_before
+    assert not torch.are_deterministic_algorithms_enabled()

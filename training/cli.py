@@ -196,7 +196,8 @@ def summary(result: TrainResult) -> str:
         f"at epoch {result.best_epoch} of {len(result.history) - 1}"
         f"{' (stopped early)' if result.stopped_early else ''}; predicting the mean: "
         f"{result.baseline_val_loss:.5f}",
-        f"throughput    {result.samples_per_s:.1f} samples/s ({info['threads']} threads), "
+        f"throughput    {result.samples_per_s:.1f} samples/s ({info['threads']} thread"
+        f"{'s' if info['threads'] != 1 else ''}), "
         f"{result.seconds:.1f} s in all",
         f"wrote         {result.checkpoint}, {result.plot}, {result.curves_csv}",
     ]

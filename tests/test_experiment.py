@@ -1,0 +1,130 @@
+"""The experiment end to end at a tiny size, and its resume: record, expert, train, export,
+evaluate, report; an interrupted run redoes no finished step."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from mac_runtime.contract import read_contract
+from mac_runtime.errors import UserError
+from training import experiment as experiment_module
+from training.experiment import PROFILES, Experiment, Recording, main, run_experiment
+
+# Two networks, one track, a few hundred frames, 1 epoch, 1 lap: the whole pipeline in
+# well under a minute.
+TINY = replace(
+    PROFILES["tiny"],
+    recordings=(Recording(200, 0.1, 0.05, 0.5, 1),),
+    archs=("rnn_gru", "cnn3d_res_minus"),
+)
+
+
+class Interrupted(KeyboardInterrupt):
+    pass
+
+
+def test_interrupted_run_resumes_without_redoing_finished_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls: dict[str, list[str]] = {"record": [], "train": [], "eval": []}
+    real_record, real_train = experiment_module.record_tub, experiment_module.train
+    real_evaluate = Experiment.evaluate
+    interrupt_training_of = {"cnn3d_res_minus"}
+
+    def counting_record(world, frames, out, **kwargs):  # noqa: ANN001, ANN202
+        calls["record"].append(Path(out).name)
+        return real_record(world, frames, out, **kwargs)
+
+    def counting_train(config):  # noqa: ANN001, ANN202
+        calls["train"].append(config.arch)
+        if config.arch in interrupt_training_of:
+            raise Interrupted  # as Ctrl-C in the middle of the second network's training
+        return real_train(config)
+
+    def counting_evaluate(self, track, pilot, laps):  # noqa: ANN001, ANN202
+        calls["eval"].append(getattr(pilot, "name", "expert"))
+        return real_evaluate(self, track, pilot, laps)
+
+    monkeypatch.setattr(experiment_module, "record_tub", counting_record)
+    monkeypatch.setattr(experiment_module, "train", counting_train)
+    monkeypatch.setattr(Experiment, "evaluate", counting_evaluate)
+    out = tmp_path / "results"
+
+    with pytest.raises(Interrupted):
+        run_experiment(TINY, out, progress=False)
+    assert calls["record"] == ["mini_monaco_0"]
+    assert calls["train"] == ["rnn_gru", "cnn3d_res_minus"]
+    assert (out / "models" / "rnn_gru.onnx").is_file()
+    assert not (out / "models" / "cnn3d_res_minus.pt").exists()  # nothing half-written
+    assert not (out / "steps" / "train@cnn3d_res_minus.json").exists()
+    tub_catalog = out / "data" / "mini_monaco_0" / "catalog_0.catalog"
+    recorded_at = tub_catalog.stat().st_mtime_ns
+    finished_onnx_at = (out / "models" / "rnn_gru.onnx").stat().st_mtime_ns
+    evaluations_before = len(calls["eval"])
+
+    interrupt_training_of.clear()
+    for kind in calls:
+        calls[kind].clear()
+    resumed = run_experiment(TINY, out, progress=False)
+
+    assert calls["record"] == []  # the tub was not recorded again
+    assert calls["train"] == ["cnn3d_res_minus"]  # only the unfinished network trained
+    assert len(calls["eval"]) == 1  # expert and rnn_gru evaluations were not rerun
+    assert evaluations_before == 2
+    assert tub_catalog.stat().st_mtime_ns == recorded_at
+    assert (out / "models" / "rnn_gru.onnx").stat().st_mtime_ns == finished_onnx_at
+    skipped = {record.step for record in resumed.records if record.skipped}
+    assert {"record:mini_monaco_0", "train:rnn_gru", "export:rnn_gru"} <= skipped
+    assert {record.step for record in resumed.records if not record.skipped} == {
+        "train:cnn3d_res_minus",
+        "export:cnn3d_res_minus",
+        "eval:cnn3d_res_minus@mini_monaco",
+    }
+
+    # The outputs: ONNX pilots with their contracts, metrics, figures and the report.
+    contract = read_contract(out / "models" / "cnn3d_res_minus.onnx")
+    assert (contract.input.height, contract.input.width) == (TINY.height, TINY.width)
+    expert = json.loads((out / "eval" / "expert@mini_monaco.json").read_text())
+    assert expert["laps_completed"] == 1 and expert["lap_time_mean_s"] > 0
+    for name in ("rnn_gru", "cnn3d_res_minus"):
+        document = json.loads((out / "eval" / f"{name}@mini_monaco.json").read_text())
+        assert document["pilot"] == name and document["ended_by"] in {"laps", "stuck", "time_limit"}
+    for figure in ("figures/lap_times.png", "figures/training_curves.png"):
+        assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert "## Table I" in report and "## Table II" in report
+    assert f"{expert['lap_time_mean_s']:.2f} ± {expert['lap_time_std_s']:.2f}" in report
+    assert "skipped (finished earlier)" in report
+
+    # A third run finds everything done and runs nothing.
+    for kind in calls:
+        calls[kind].clear()
+    again = run_experiment(TINY, out, progress=False)
+    assert all(record.skipped for record in again.records)
+    assert calls == {"record": [], "train": [], "eval": []}
+
+
+def test_rerun_with_other_settings_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    Experiment(TINY, out, progress=False).prepare()
+    with pytest.raises(UserError, match="other settings"):
+        Experiment(replace(TINY, epochs=2), out, progress=False).prepare()
+
+
+def test_network_too_small_for_the_input_fails_before_any_work(tmp_path: Path) -> None:
+    profile = replace(TINY, archs=("cnn3d_res_plus",))  # needs >= 96 x 128
+    with pytest.raises(UserError, match="too small"):
+        run_experiment(profile, tmp_path / "results", progress=False)
+    assert not (tmp_path / "results" / "data" / "mini_monaco_0").exists()
+
+
+def test_command_line_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    assert main(["--profile", "tiny", "--out", str(target), "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+    assert main(["--profile", "tiny", "--laps", "0", "--out", str(tmp_path / "r")]) == 2
