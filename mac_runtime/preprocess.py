@@ -41,7 +41,10 @@ def preprocess_frame(
             out[index] -= near
             out[index] *= 1.0 / (far - near)
         else:
-            np.multiply(rgb[:, :, _RGB_INDEX[channel]], spec.rgb_scale, out=out[index])
+            # copy then scale in float32: multiplying the uint8 view by a Python float
+            # would go through a float64 temporary
+            np.copyto(out[index], rgb[:, :, _RGB_INDEX[channel]])
+            out[index] *= np.float32(spec.rgb_scale)
     return out
 
 

@@ -11,9 +11,11 @@ Layout (REFERENCE.md, DonkeyCar parts/tub_v2.py and parts/datastore_v2.py):
     TUB/images/{index}_cam_depth_array_.png     depth, 16-bit PNG, millimetres
 
 Every record gets `_index`, `_session_id` ("yy-mm-dd_N") and `_timestamp_ms`. Deletes are
-soft (`deleted_indexes`). Crash safety: each record line is flushed as it is written and the
-catalog manifest is replaced atomically after it, so `kill -9` loses at most the record in
-flight; the reader also ignores a torn last line.
+soft (`deleted_indexes`). Crash safety: each record line is flushed as it is written, so
+`kill -9` loses at most the record in flight; the reader ignores a torn last line, and a
+writer that reopens the tub cuts it off and rebuilds the catalog manifest from the catalog.
+The catalog manifest is replaced atomically every `MANIFEST_EVERY` records and on close
+(rewriting it per record was the largest per-tick cost of telemetry).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ IMAGE_KEY = "cam/image_array"
 DEPTH_KEY = "cam/depth_array"
 DEFAULT_MAX_LEN = 1000  # DonkeyCar's catalog length
 DEPTH_PNG_SCALE = 1000.0  # millimetres per metre
+MANIFEST_EVERY = 20  # records between catalog-manifest rewrites (1 s at 20 Hz)
 _FILE_TYPES = {"image_array": ".jpg", "depth_array": ".png"}
 
 
@@ -104,6 +107,7 @@ class TubWriter:
         self.session_id = self._new_session_id()
         self._catalog_file = None
         self._catalog_manifest: dict[str, Any] | None = None
+        self._unsaved_records = 0
         self._write_manifest()
 
     # --- sessions / manifest -------------------------------------------------------------
@@ -133,15 +137,19 @@ class TubWriter:
             self.catalog_paths.append(name)
             self._write_manifest()  # manifest names the catalog before it has records
         manifest_path = self.path / f"{name}_manifest"
+        created_at = time.time()
         if manifest_path.exists():
-            self._catalog_manifest = json.loads(manifest_path.read_text())
-        else:
-            self._catalog_manifest = {
-                "path": name,
-                "created_at": time.time(),
-                "start_index": number * self.max_len,
-                "line_lengths": [],
-            }
+            try:
+                created_at = json.loads(manifest_path.read_text()).get("created_at", created_at)
+            except (OSError, json.JSONDecodeError):
+                pass  # rebuilt below from the catalog itself
+        self._catalog_manifest = {
+            "path": name,
+            "created_at": created_at,
+            "start_index": number * self.max_len,
+            "line_lengths": _repair_catalog(self.path / name),
+        }
+        self._unsaved_records = 0
         self._catalog_file = open(self.path / name, "a", encoding="utf-8")  # noqa: SIM115
 
     # --- records -----------------------------------------------------------------------
@@ -174,12 +182,19 @@ class TubWriter:
         self._catalog_file.write(line)
         self._catalog_file.flush()
         self._catalog_manifest["line_lengths"].append(len(line.encode("utf-8")))
-        _atomic_write(
-            self.path / f"{self._catalog_manifest['path']}_manifest",
-            json.dumps(self._catalog_manifest),
-        )
+        self._unsaved_records += 1
+        if self._unsaved_records >= MANIFEST_EVERY:
+            self._save_catalog_manifest()
         self.current_index += 1
         return index
+
+    def _save_catalog_manifest(self) -> None:
+        if self._catalog_manifest is not None:
+            _atomic_write(
+                self.path / f"{self._catalog_manifest['path']}_manifest",
+                json.dumps(self._catalog_manifest),
+            )
+            self._unsaved_records = 0
 
     def _write_image(self, index: int, key: str, kind: str, value: np.ndarray) -> str:
         name = image_file_name(index, key, _FILE_TYPES[kind])
@@ -206,6 +221,7 @@ class TubWriter:
         if self._catalog_file is not None:
             self._catalog_file.close()
             self._catalog_file = None
+            self._save_catalog_manifest()
 
     def close(self) -> None:
         self._close_catalog()
@@ -266,6 +282,19 @@ def _iter_catalog_lines(path: Path, catalog_paths: list[str]) -> Iterator[dict[s
                     yield json.loads(line)
                 except json.JSONDecodeError:
                     raise TubError(f"{catalog}: corrupt record line") from None
+
+
+def _repair_catalog(catalog: Path) -> list[int]:
+    """Cut off a torn last line (a crash mid-write) and return the byte length of each
+    complete line, for the catalog manifest."""
+    if not catalog.exists():
+        return []
+    data = catalog.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if len(complete) != len(data):
+        with catalog.open("r+b") as handle:
+            handle.truncate(len(complete))
+    return [len(line) + 1 for line in complete.split(b"\n")[:-1]]
 
 
 def _count_records(path: Path, catalog_paths: list[str], max_len: int) -> int:
