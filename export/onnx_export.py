@@ -244,6 +244,24 @@ def export_onnx(
         temporary.unlink(missing_ok=True)
 
 
+def write_and_read_back(
+    temporary: Path, onnx_bytes: bytes, contract: ModelContract, output: Path
+) -> None:
+    """Write the graph to `temporary` and read its contract back as the runtime will
+    (`mac_runtime.contract.read_contract`); UserError if it cannot be written or read, or
+    reads back different from `contract`."""
+    try:
+        temporary.write_bytes(onnx_bytes)
+    except OSError as error:
+        raise UserError(f"{output}: cannot write ({error.strerror})") from None
+    try:
+        read_back = read_contract(temporary)
+    except ContractError as error:
+        raise UserError(f"the runtime cannot read the embedded contract: {error}") from None
+    if read_back.to_dict() != ModelContract.from_json(contract.to_json()).to_dict():
+        raise UserError("the contract read back from the file differs from the one written")
+
+
 def _export_checked(
     model: nn.Module,
     contract: ModelContract,
@@ -304,16 +322,7 @@ def _export_checked(
         },
     )
     onnx.helper.set_model_props(proto, {CONTRACT_KEY: stamped.to_json()})
-    try:
-        temporary.write_bytes(proto.SerializeToString())
-    except OSError as error:
-        raise UserError(f"{output}: cannot write ({error.strerror})") from None
-    try:
-        read_back = read_contract(temporary)
-    except ContractError as error:
-        raise UserError(f"the runtime cannot read the embedded contract: {error}") from None
-    if read_back.to_dict() != ModelContract.from_json(stamped.to_json()).to_dict():
-        raise UserError("the contract read back from the file differs from the one written")
+    write_and_read_back(temporary, proto.SerializeToString(), stamped, output)
     latency = median_latency_ms(session, windows[0], runs=latency_runs)
     size = temporary.stat().st_size
     os.replace(temporary, output)

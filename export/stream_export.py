@@ -39,13 +39,16 @@ import onnxruntime
 import torch
 from torch import nn
 
-from export.onnx_export import DEFAULT_OPSET, EXPORTER, sample_windows_from_tub
+from export.onnx_export import (
+    DEFAULT_OPSET,
+    EXPORTER,
+    sample_windows_from_tub,
+    write_and_read_back,
+)
 from mac_runtime.contract import (
     CONTRACT_KEY,
-    ContractError,
     ModelContract,
     StateSpec,
-    read_contract,
 )
 from mac_runtime.errors import UserError
 from mac_runtime.onnx_session import create_session
@@ -479,16 +482,7 @@ def export_stream_file(
             random_count=random_count,
             provenance=provenance,
         )
-        try:
-            temporary.write_bytes(result.onnx_bytes)
-        except OSError as error:
-            raise UserError(f"{output}: cannot write ({error.strerror})") from None
-        try:
-            read_back = read_contract(temporary)
-        except ContractError as error:
-            raise UserError(f"the runtime cannot read the embedded contract: {error}") from None
-        if read_back.to_dict() != ModelContract.from_json(result.contract.to_json()).to_dict():
-            raise UserError("the contract read back from the file differs from the one written")
+        write_and_read_back(temporary, result.onnx_bytes, result.contract, output)
         session = create_session(result.onnx_bytes, threads=latency_threads)
         latency = median_tick_ms(session, result.contract)
         size = temporary.stat().st_size

@@ -416,74 +416,35 @@ class RecurrentPilot(nn.Module):
         return self.head(features.reshape(batch, steps, -1))
 
 
-def _build_recurrent(
-    cell: type[nn.RNNBase],
-    arch: str,
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    encoder_dropout: float,
-    head_dropout: float,
-    frame_features: int,
-    hidden_size: int,
-) -> nn.Module:
-    encoder = FrameEncoder(channels, height, width, frame_features, encoder_dropout, arch)
-    head = RecurrentHead(cell, frame_features, hidden_size, head_dropout)
-    model = RecurrentPilot(encoder, head)
-    keras_initialise(model)
-    return model
+def _recurrent_builder(cell: type[nn.RNNBase], arch: str) -> Builder:
+    """The builder of DonkeyCar's RNN with `cell` layers (LSTM: DonkeyCar's rnn_lstm; GRU:
+    the paper's variant). Every hyper-parameter is a keyword with a default, as
+    `model_kwargs` reads them from the signature."""
+
+    def build(
+        *,
+        seq_len: int,
+        channels: int,
+        height: int,
+        width: int,
+        encoder_dropout: float = 0.3,  # DonkeyCar rnn_lstm drop_out
+        head_dropout: float = 0.1,
+        frame_features: int = 100,
+        hidden_size: int = 128,
+    ) -> nn.Module:
+        # seq_len is part of every builder's signature; the recurrent head runs any T.
+        encoder = FrameEncoder(channels, height, width, frame_features, encoder_dropout, arch)
+        head = RecurrentHead(cell, frame_features, hidden_size, head_dropout)
+        model = RecurrentPilot(encoder, head)
+        keras_initialise(model)
+        return model
+
+    build.__name__ = build.__qualname__ = f"build_{arch}"
+    return build
 
 
-def build_rnn_lstm(
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    encoder_dropout: float = 0.3,  # DonkeyCar rnn_lstm drop_out
-    head_dropout: float = 0.1,
-    frame_features: int = 100,
-    hidden_size: int = 128,
-) -> nn.Module:
-    return _build_recurrent(
-        nn.LSTM,
-        "rnn_lstm",
-        seq_len=seq_len,
-        channels=channels,
-        height=height,
-        width=width,
-        encoder_dropout=encoder_dropout,
-        head_dropout=head_dropout,
-        frame_features=frame_features,
-        hidden_size=hidden_size,
-    )
-
-
-def build_rnn_gru(
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    encoder_dropout: float = 0.3,
-    head_dropout: float = 0.1,
-    frame_features: int = 100,
-    hidden_size: int = 128,
-) -> nn.Module:
-    return _build_recurrent(
-        nn.GRU,
-        "rnn_gru",
-        seq_len=seq_len,
-        channels=channels,
-        height=height,
-        width=width,
-        encoder_dropout=encoder_dropout,
-        head_dropout=head_dropout,
-        frame_features=frame_features,
-        hidden_size=hidden_size,
-    )
+build_rnn_lstm = _recurrent_builder(nn.LSTM, "rnn_lstm")
+build_rnn_gru = _recurrent_builder(nn.GRU, "rnn_gru")
 
 
 # --- DonkeyCar 3D CNN (build_3d_cnn) -------------------------------------------------------

@@ -16,6 +16,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
+import training.causal  # noqa: F401 - registers the causal architectures (cnn3d_*_causal)
 from mac_runtime.errors import EXIT_USAGE, UserError, cli_errors
 from training.architectures import ARCHITECTURES
 from training.train import (
