@@ -28,7 +28,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from firmware_bridge import protocol as p
-from firmware_bridge.firmware_host import COUNTER_NAMES, FIRMWARE_DIR
+from firmware_bridge.firmware_host import COUNTER_NAMES, decoded_records, make_host_target
 
 TYPES = list(p.MessageType)
 
@@ -128,17 +128,7 @@ def feed_c(executable: Path, data: bytes) -> tuple[list, dict[str, int], float, 
     if result.returncode != 0:
         sys.stderr.write(result.stderr.decode(errors="replace")[-3000:])
         return [], {}, seconds, 1
-    frames, raw, position = [], result.stdout, 0
-    while position < len(raw):
-        length = raw[position + 3]
-        frames.append(
-            (
-                raw[position],
-                int.from_bytes(raw[position + 1 : position + 3], "little"),
-                raw[position + 4 : position + 4 + length],
-            )
-        )
-        position += 4 + length
+    frames = decoded_records(result.stdout)
     counters = {}
     for item in result.stderr.decode().split():
         name, _, value = item.partition("=")
@@ -147,15 +137,10 @@ def feed_c(executable: Path, data: bytes) -> tuple[list, dict[str, int], float, 
 
 
 def build_c(directory: Path) -> Path:
-    result = subprocess.run(
-        ["make", "-s", "-C", str(FIRMWARE_DIR), "host-decode", f"BUILD={directory}"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    if result.returncode != 0:
-        raise SystemExit(f"error: make host-decode failed:\n{result.stdout}{result.stderr}")
-    return directory / "host" / "mac_decode"
+    try:
+        return make_host_target(directory, "host-decode", "mac_decode", timeout_s=300)
+    except RuntimeError as error:
+        raise SystemExit(f"error: {error}") from None
 
 
 def main() -> int:

@@ -28,10 +28,10 @@ import torch
 from torch import nn
 
 from mac_runtime.contract import (
-    CONTRACT_KEY,
     ContractError,
     InputSpec,
     ModelContract,
+    contract_metadata,
     read_contract,
 )
 from mac_runtime.errors import UserError
@@ -321,7 +321,7 @@ def _export_checked(
             "export_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         },
     )
-    onnx.helper.set_model_props(proto, {CONTRACT_KEY: stamped.to_json()})
+    onnx.helper.set_model_props(proto, contract_metadata(stamped))
     write_and_read_back(temporary, proto.SerializeToString(), stamped, output)
     latency = median_latency_ms(session, windows[0], runs=latency_runs)
     size = temporary.stat().st_size

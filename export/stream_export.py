@@ -46,9 +46,9 @@ from export.onnx_export import (
     write_and_read_back,
 )
 from mac_runtime.contract import (
-    CONTRACT_KEY,
     ModelContract,
     StateSpec,
+    contract_metadata,
 )
 from mac_runtime.errors import UserError
 from mac_runtime.onnx_session import create_session
@@ -352,7 +352,7 @@ def sample_sequences_from_tub(
 
 
 def with_metadata(proto: onnx.ModelProto, contract: ModelContract) -> bytes:
-    onnx.helper.set_model_props(proto, {CONTRACT_KEY: contract.to_json()})
+    onnx.helper.set_model_props(proto, contract_metadata(contract))
     return proto.SerializeToString()
 
 

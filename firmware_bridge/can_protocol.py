@@ -21,10 +21,11 @@ in CAN_PACKET_PROCESS_SHORT_BUFFER (8), which the VESC hands to its command proc
 
 from __future__ import annotations
 
-import binascii
 import enum
 import struct
 from dataclasses import dataclass
+
+from firmware_bridge.protocol import crc16
 
 # --- common ---------------------------------------------------------------------------
 
@@ -45,9 +46,9 @@ class FrameError(ValueError):
     """A received frame does not check out (length, checksum, range)."""
 
 
-def crc16_xmodem(data: bytes) -> int:
-    """CRC-16/XMODEM (poly 0x1021, init 0; check value 0x31C3), REFERENCE.md."""
-    return binascii.crc_hqx(data, 0)
+# CRC-16/XMODEM (poly 0x1021, init 0; check value 0x31C3, REFERENCE.md): the same CRC as
+# the serial frames, from the one function that computes it.
+crc16_xmodem = crc16
 
 
 # --- profile mac ----------------------------------------------------------------------

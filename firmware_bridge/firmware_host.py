@@ -34,18 +34,44 @@ COUNTER_NAMES = (
 )
 
 
-def build_host_library(build_dir: str | os.PathLike[str]) -> Path:
-    """Compile the host library into `build_dir`/host with the firmware's Makefile."""
+def make_host_target(
+    build_dir: str | os.PathLike[str], target: str, product: str, timeout_s: float = 120
+) -> Path:
+    """`make <target>` with the firmware's Makefile into `build_dir`/host; the path of
+    `product` there. RuntimeError with make's output if it fails."""
     build_dir = Path(build_dir)
     result = subprocess.run(
-        ["make", "-s", "-C", str(FIRMWARE_DIR), "host", f"BUILD={build_dir.resolve()}"],
+        ["make", "-s", "-C", str(FIRMWARE_DIR), target, f"BUILD={build_dir.resolve()}"],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout_s,
     )
     if result.returncode != 0:
-        raise RuntimeError(f"make host failed:\n{result.stdout}{result.stderr}")
-    return build_dir / "host" / LIBRARY_NAME
+        raise RuntimeError(f"make {target} failed:\n{result.stdout}{result.stderr}")
+    return build_dir / "host" / product
+
+
+def build_host_library(build_dir: str | os.PathLike[str]) -> Path:
+    """Compile the host library into `build_dir`/host with the firmware's Makefile."""
+    return make_host_target(build_dir, "host", LIBRARY_NAME)
+
+
+def decoded_records(raw: bytes) -> list[tuple[int, int, bytes]]:
+    """The C decoder's output records -> [(type, sequence, payload), ...]. A record is the
+    type byte, the sequence (u16 little-endian), the payload length byte, the payload."""
+    frames: list[tuple[int, int, bytes]] = []
+    position = 0
+    while position < len(raw):
+        length = raw[position + 3]
+        frames.append(
+            (
+                raw[position],
+                int.from_bytes(raw[position + 1 : position + 3], "little"),
+                raw[position + 4 : position + 4 + length],
+            )
+        )
+        position += 4 + length
+    return frames
 
 
 def load_library(path: str | os.PathLike[str]) -> ctypes.CDLL:
@@ -100,18 +126,7 @@ class HostDecoder:
             )
             if written < 0:
                 raise RuntimeError("decoder output buffer too small")
-            raw = self._out.raw[:written]
-            position = 0
-            while position < written:
-                length = raw[position + 3]
-                frames.append(
-                    (
-                        raw[position],
-                        int.from_bytes(raw[position + 1 : position + 3], "little"),
-                        raw[position + 4 : position + 4 + length],
-                    )
-                )
-                position += 4 + length
+            frames.extend(decoded_records(self._out.raw[:written]))
         return frames
 
     def counters(self) -> dict[str, int]:

@@ -307,14 +307,13 @@ def cobs_decode(data: bytes) -> bytes | None:
 
 def encode_frame(message: Message, sequence: int) -> bytes:
     """Wire bytes for one message: 0x00, COBS(header + payload + CRC), 0x00."""
-    body = _HEADER.pack(PROTOCOL_VERSION, int(message.TYPE), sequence & 0xFFFF) + message.payload()
-    return b"\x00" + cobs_encode(body + _CRC.pack(crc16(body))) + b"\x00"
+    return encode_raw_frame(int(message.TYPE), sequence, message.payload())
 
 
 def encode_raw_frame(
     frame_type: int, sequence: int, payload: bytes, version: int = PROTOCOL_VERSION
 ) -> bytes:
-    """Wire bytes for arbitrary header fields (test vectors and fuzzing)."""
+    """Wire bytes for any header fields (`encode_frame`, test vectors and fuzzing)."""
     body = _HEADER.pack(version & 0xFF, frame_type & 0xFF, sequence & 0xFFFF) + payload
     return b"\x00" + cobs_encode(body + _CRC.pack(crc16(body))) + b"\x00"
 

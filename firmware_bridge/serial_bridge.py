@@ -169,6 +169,7 @@ class SerialBridge(MotorBridge):
         self._config_confirmed = False
         self._last_error = ""
         self._last_status: protocol.Status | None = None
+        self._firmware_version: str | None = None  # of _last_status, formatted once
         self._last_status_ns: int | None = None
         self._status_reference: int | None = None
         self._rtt_ms: float | None = None
@@ -234,11 +235,7 @@ class SerialBridge(MotorBridge):
             good_frames=board_good + received.frames,
             crc_errors=board_crc + received.crc_errors,
             sequence_gaps=board_gaps + self._status_gaps,
-            firmware_version=(
-                ".".join(str(part) for part in status.firmware_version)
-                if status is not None
-                else None
-            ),
+            firmware_version=self._firmware_version,
             detail=detail,
         )
 
@@ -405,6 +402,8 @@ class SerialBridge(MotorBridge):
             self._status_reference = None
         if not self._accept_sequence(sequence):
             return  # duplicate or delayed STATUS
+        if previous is None or status.firmware_version != previous.firmware_version:
+            self._firmware_version = ".".join(str(part) for part in status.firmware_version)
         self._last_status = status
         self._last_status_ns = now_ns
         if not self._board_has_our_config(status) and now_ns >= self._next_config_ns:

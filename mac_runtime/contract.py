@@ -19,6 +19,7 @@ CONTRACT_FORMAT = 1
 LAYOUTS = ("NTCHW", "NCTHW")  # N batch, T time, C channels, H, W
 MODES = ("window", "stream")
 CHANNEL_SETS = {"rgbd": ("r", "g", "b", "d"), "rgb": ("r", "g", "b")}
+DEFAULT_DEPTH_CLIP_M = (0.0, 10.0)  # (near, far) metres when a contract or caller names none
 
 
 class ContractError(ValueError):
@@ -50,7 +51,7 @@ class InputSpec:
     dtype: str = "float32"
     rgb_scale: float = 1.0 / 255.0
     depth_unit: str = "m"
-    depth_clip_m: tuple[float, float] = (0.0, 10.0)
+    depth_clip_m: tuple[float, float] = DEFAULT_DEPTH_CLIP_M
 
     @property
     def uses_depth(self) -> bool:
@@ -123,7 +124,7 @@ class ModelContract:
             arch = ArchSpec(**_require(document, "arch", dict))
             raw_input = dict(_require(document, "input", dict))
             raw_input["channels"] = tuple(raw_input.get("channels", ()))
-            raw_input["depth_clip_m"] = tuple(raw_input.get("depth_clip_m", (0.0, 10.0)))
+            raw_input["depth_clip_m"] = tuple(raw_input.get("depth_clip_m", DEFAULT_DEPTH_CLIP_M))
             input_spec = InputSpec(**raw_input)
             raw_outputs = dict(document.get("outputs") or {})
             for key in ("steering_range", "throttle_range"):
@@ -201,7 +202,7 @@ def make_input_spec(
     height: int = 120,
     width: int = 160,
     name: str = "frames",
-    depth_clip_m: tuple[float, float] = (0.0, 10.0),
+    depth_clip_m: tuple[float, float] = DEFAULT_DEPTH_CLIP_M,
 ) -> InputSpec:
     """Build an InputSpec from the names users type (`rgbd` / `rgb`)."""
     if channels not in CHANNEL_SETS:
@@ -215,6 +216,12 @@ def make_input_spec(
         width=width,
         depth_clip_m=depth_clip_m,
     )
+
+
+def contract_metadata(contract: ModelContract) -> dict[str, str]:
+    """The ONNX custom metadata entry that carries `contract`: what the exporter stores in
+    the model's metadata_props and `contract_from_metadata` reads back."""
+    return {CONTRACT_KEY: contract.to_json()}
 
 
 def contract_from_metadata(metadata: dict[str, str], source: str = "model") -> ModelContract:

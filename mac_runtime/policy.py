@@ -133,7 +133,58 @@ def _to_unit_range(value: float, value_range: tuple[float, float]) -> float:
     return 2.0 * (value - low) / (high - low) - 1.0
 
 
-class OnnxPilot(Pilot):
+class ContractPilot(Pilot):
+    """What every ONNX pilot shares: its session and contract, the frame the loop checks
+    the source against at start, and the contract's reading of the controls tensor. A
+    subclass checks the session against the contract before calling this `__init__`."""
+
+    def __init__(
+        self,
+        session: ort.InferenceSession,
+        contract: ModelContract,
+        source: str,
+        resize: bool,
+    ) -> None:
+        self.session = session
+        self.contract = contract
+        self.source = source
+        spec = contract.input
+        self.requires_depth = spec.uses_depth
+        self.frame_size = None if resize else (spec.height, spec.width)
+        outputs = contract.outputs
+        self._steering_index = outputs.steering_index
+        self._throttle_index = outputs.throttle_index
+        self._steering_range = outputs.steering_range
+        self._throttle_range = outputs.throttle_range
+
+    def _check_depth(self, frame: RgbdFrame) -> None:
+        if self.requires_depth and frame.depth is None:
+            raise ValueError(f"model {self.source} needs depth but frame {frame.sequence} has none")
+
+    def _controls(self, controls: np.ndarray) -> tuple[float, float]:
+        """The network's controls row (batch 1) -> raw (steering, throttle) in [-1, 1]."""
+        flat = controls.reshape(-1)  # (1, columns) at batch 1: a view
+        steering = _to_unit_range(float(flat[self._steering_index]), self._steering_range)
+        throttle = _to_unit_range(float(flat[self._throttle_index]), self._throttle_range)
+        return steering, throttle
+
+    def describe(self) -> dict[str, Any]:
+        spec = self.contract.input
+        return {
+            "name": self.name,
+            "model": self.source,
+            "arch": self.contract.arch.name,
+            "mode": self.contract.mode,
+            "layout": spec.layout,
+            "seq_len": spec.seq_len,
+            "channels": "".join(spec.channels),
+            "height": spec.height,
+            "width": spec.width,
+            "providers": list(self.session.get_providers()),
+        }
+
+
+class OnnxPilot(ContractPilot):
     """Window-mode ONNX pilot: the last T frames, whole window through the network each
     tick. Nothing is allocated per tick except what onnxruntime returns (a 1 x 2 array)."""
 
@@ -152,18 +203,11 @@ class OnnxPilot(Pilot):
                 f"model {source}: OnnxPilot runs window-mode models, not {contract.mode!r}"
             )
         check_window_session(session, contract, source)
-        self.session = session
-        self.contract = contract
-        self.source = source
-        spec = contract.input
-        self.requires_depth = spec.uses_depth
-        self.frame_size = None if resize else (spec.height, spec.width)
-        self.ring = FrameRing(spec, pad_with_first_frame=pad_with_first_frame)
+        super().__init__(session, contract, source, resize)
+        self.ring = FrameRing(contract.input, pad_with_first_frame=pad_with_first_frame)
         # One feed dict per ring slot, built once: the tick only picks one.
-        self._feeds = [{spec.name: view} for view in self.ring.views]
+        self._feeds = [{contract.input.name: view} for view in self.ring.views]
         self._output_names = [contract.outputs.tensor]
-        self._steering_index = contract.outputs.steering_index
-        self._throttle_index = contract.outputs.throttle_index
         self._last_frame: RgbdFrame | None = None
 
     # --- Pilot --------------------------------------------------------------------------
@@ -175,8 +219,7 @@ class OnnxPilot(Pilot):
         if frame is self._last_frame:
             self.ring.push_again()
             return
-        if self.requires_depth and frame.depth is None:
-            raise ValueError(f"model {self.source} needs depth but frame {frame.sequence} has none")
+        self._check_depth(frame)
         self.ring.push(frame.rgb, frame.depth)
         self._last_frame = frame
 
@@ -185,15 +228,10 @@ class OnnxPilot(Pilot):
         return self.ring.full
 
     def infer(self) -> tuple[float, float]:
-        feed = self._feeds[self.ring.window_slot()] if self.ring.full else None
-        if feed is None:
+        if not self.ring.full:
             raise RuntimeError("infer() before the window is full")
-        controls = self.session.run(self._output_names, feed)[0]
-        flat = controls.reshape(-1)  # (1, 2) at batch 1: a view
-        outputs = self.contract.outputs
-        steering = _to_unit_range(float(flat[self._steering_index]), outputs.steering_range)
-        throttle = _to_unit_range(float(flat[self._throttle_index]), outputs.throttle_range)
-        return steering, throttle
+        feed = self._feeds[self.ring.window_slot()]
+        return self._controls(self.session.run(self._output_names, feed)[0])
 
     # --- start-up ------------------------------------------------------------------------
     def warm_up(self, runs: int = WARMUP_RUNS) -> bool:
@@ -204,21 +242,6 @@ class OnnxPilot(Pilot):
         for _ in range(runs):
             controls = self.session.run(self._output_names, self._feeds[0])[0]
         return controls is None or bool(np.isfinite(np.asarray(controls)).all())
-
-    def describe(self) -> dict[str, Any]:
-        spec = self.contract.input
-        return {
-            "name": self.name,
-            "model": self.source,
-            "arch": self.contract.arch.name,
-            "mode": self.contract.mode,
-            "layout": spec.layout,
-            "seq_len": spec.seq_len,
-            "channels": "".join(spec.channels),
-            "height": spec.height,
-            "width": spec.width,
-            "providers": list(self.session.get_providers()),
-        }
 
 
 # contract mode -> "module:Class" of the Pilot that runs it (imported on demand)

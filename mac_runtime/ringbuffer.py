@@ -62,8 +62,13 @@ class FrameRing:
                 for p in positions
             ]
             self._targets.append((primary, pairs))
-        # Holds the previous frame while it is written again (push_again).
+        # Holds the previous frame while it is written again (push_again), needed only where
+        # the previous frame's slots and the new ones overlap (T = 1); per start slot.
         self._scratch = np.zeros((channels, spec.height, spec.width), dtype=np.float32)
+        self._overlaps_previous = [
+            np.shares_memory(self._targets[start][0], self._targets[start - 1][0])
+            for start in range(units)
+        ]
         # One view per possible start slot, built once, so reading the window allocates
         # nothing (not even an ndarray header).
         self._views = [
@@ -96,10 +101,13 @@ class FrameRing:
         preprocessing it again."""
         if self._count == 0:
             raise RuntimeError("push_again() before any frame was pushed")
-        previous, _ = self._targets[(self._count - 1) % self._window_units]
-        np.copyto(self._scratch, previous)  # the new slots may overlap the old (T = 1)
-        primary, pairs = self._targets[self._count % self._window_units]
-        np.copyto(primary, self._scratch)
+        slot = self._count % self._window_units
+        previous, _ = self._targets[slot - 1]  # slot -1 is the last one
+        primary, pairs = self._targets[slot]
+        if self._overlaps_previous[slot]:
+            np.copyto(self._scratch, previous)
+            previous = self._scratch
+        np.copyto(primary, previous)
         self._commit(pairs)
 
     def _commit(self, pairs: list[tuple[np.ndarray, np.ndarray]]) -> None:

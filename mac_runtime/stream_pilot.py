@@ -48,10 +48,9 @@ import onnxruntime as ort
 from mac_runtime.contract import ModelContract
 from mac_runtime.errors import UserError
 from mac_runtime.messages import RgbdFrame
-from mac_runtime.policy import Pilot, _dims_match, _shape_text, _to_unit_range
+from mac_runtime.policy import WARMUP_RUNS, ContractPilot, _dims_match, _shape_text
 from mac_runtime.preprocess import preprocess_frame
 
-WARMUP_RUNS = 3  # first runs pay for memory planning and kernel selection
 DEFAULT_MAX_SEQUENCE_STEP = 1
 
 
@@ -120,7 +119,7 @@ def check_stream_session(
         )
 
 
-class StreamPilot(Pilot):
+class StreamPilot(ContractPilot):
     """Stream-mode ONNX pilot (see the module docstring for its policies)."""
 
     name = "onnx-stream"
@@ -137,16 +136,12 @@ class StreamPilot(Pilot):
         check_stream_session(session, contract, source)
         if max_sequence_step < 1:
             raise UserError(f"max_sequence_step {max_sequence_step}: need >= 1")
-        self.session = session
-        self.contract = contract
-        self.source = source
+        super().__init__(session, contract, source, resize)
         self.pad_with_first_frame = pad_with_first_frame
         self.max_sequence_step = max_sequence_step
         # With step 1 the loop's gap rule is this pilot's; a larger step the pilot applies.
         self.resets_on_gap = max_sequence_step == 1
         spec = contract.input
-        self.requires_depth = spec.uses_depth
-        self.frame_size = None if resize else (spec.height, spec.width)
         self.warmup_frames = contract.warmup_frames
         # The preprocessed newest frame; its layout view (seq_len 1) is what the graph reads.
         self._frame = np.zeros((len(spec.channels), spec.height, spec.width), dtype=np.float32)
@@ -154,7 +149,7 @@ class StreamPilot(Pilot):
         columns = next(
             node.shape[-1] for node in session.get_outputs() if node.name == contract.outputs.tensor
         )
-        self._controls = np.zeros((1, columns if isinstance(columns, int) else 2), np.float32)
+        self._controls_out = np.zeros((1, columns if isinstance(columns, int) else 2), np.float32)
         # Two copies of every state: tick k reads copy k % 2 and writes the other.
         self._states = [
             [np.zeros(state.shape, dtype=np.float32) for state in contract.states] for _ in range(2)
@@ -175,7 +170,7 @@ class StreamPilot(Pilot):
         spec = self.contract.input
         binding.bind_ortvalue_input(spec.name, ort.OrtValue.ortvalue_from_numpy(self._frame_view))
         binding.bind_ortvalue_output(
-            self.contract.outputs.tensor, ort.OrtValue.ortvalue_from_numpy(self._controls)
+            self.contract.outputs.tensor, ort.OrtValue.ortvalue_from_numpy(self._controls_out)
         )
         for index, state in enumerate(self.contract.states):
             source = ort.OrtValue.ortvalue_from_numpy(self._states[reads][index])
@@ -209,8 +204,7 @@ class StreamPilot(Pilot):
         if step is not None and step != 0 and not 0 < step <= self.max_sequence_step:
             self.gap_resets += 1
             self.reset()
-        if self.requires_depth and frame.depth is None:
-            raise ValueError(f"model {self.source} needs depth but frame {frame.sequence} has none")
+        self._check_depth(frame)
         preprocess_frame(frame.rgb, frame.depth, self.contract.input, out=self._frame)
         self._last_frame = frame
         self._last_sequence = frame.sequence
@@ -238,11 +232,7 @@ class StreamPilot(Pilot):
             )
         if self._pending:
             self._step()
-        flat = self._controls.reshape(-1)
-        outputs = self.contract.outputs
-        steering = _to_unit_range(float(flat[outputs.steering_index]), outputs.steering_range)
-        throttle = _to_unit_range(float(flat[outputs.throttle_index]), outputs.throttle_range)
-        return steering, throttle
+        return self._controls(self._controls_out)
 
     def _step(self) -> None:
         """Run the network on the pending frame and the current state; swap the copies."""
@@ -263,7 +253,7 @@ class StreamPilot(Pilot):
         for _ in range(runs):
             self.session.run_with_iobinding(self._bindings[self._current])
         if runs:
-            self.warmup_finite = all(math.isfinite(v) for v in self._controls.reshape(-1)[:2])
+            self.warmup_finite = all(math.isfinite(v) for v in self._controls_out.reshape(-1)[:2])
         for copy in self._states:
             for value in copy:
                 value.fill(0.0)
@@ -273,20 +263,12 @@ class StreamPilot(Pilot):
         self.resets = resets
 
     def describe(self) -> dict[str, Any]:
-        spec = self.contract.input
         return {
-            "name": self.name,
-            "model": self.source,
-            "arch": self.contract.arch.name,
-            "mode": self.contract.mode,
-            "layout": spec.layout,
-            "seq_len": int(self.contract.arch.kwargs.get("seq_len", spec.seq_len)),
+            **super().describe(),
+            # the window the stream reproduces (its input's own seq_len is 1)
+            "seq_len": int(self.contract.arch.kwargs.get("seq_len", self.contract.input.seq_len)),
             "warmup_frames": self.warmup_frames,
             "states": len(self.contract.states),
-            "channels": "".join(spec.channels),
-            "height": spec.height,
-            "width": spec.width,
-            "providers": list(self.session.get_providers()),
             "resets": self.resets,
             "gap_resets": self.gap_resets,
             "steps": self.steps,

@@ -29,9 +29,11 @@ response speed. The counting is the World's (sim_harness/world.py), so `mac-sil 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import statistics
 import tempfile
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -296,16 +298,33 @@ def _save_figure(figure: Any, path: str | Path) -> None:
         raise
 
 
-def plot_run(metrics: EvalMetrics, world: World, path: str | Path, title: str = "") -> None:
-    """Two panels: lap times, and the top-down trajectory over the track."""
+@contextlib.contextmanager
+def _png_figure(
+    path: str | Path, title: str, columns: int, figsize: tuple[float, float]
+) -> Iterator[Any]:
+    """One row of `columns` panels (Agg backend). When the block finishes, the figure gets
+    its title and layout and is saved as a PNG (`_save_figure`); it is closed either way."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot
+
+    figure, axes = pyplot.subplots(1, columns, figsize=figsize)
+    try:
+        yield axes
+        if title:
+            figure.suptitle(title)
+        figure.tight_layout()
+        _save_figure(figure, path)
+    finally:
+        pyplot.close(figure)
+
+
+def plot_run(metrics: EvalMetrics, world: World, path: str | Path, title: str = "") -> None:
+    """Two panels: lap times, and the top-down trajectory over the track."""
     from matplotlib.ticker import MaxNLocator
 
-    figure, (laps_axis, map_axis) = pyplot.subplots(1, 2, figsize=(12, 5))
-    try:
+    with _png_figure(path, title, columns=2, figsize=(12, 5)) as (laps_axis, map_axis):
         if metrics.lap_times_s:
             numbers = np.arange(1, len(metrics.lap_times_s) + 1)
             laps_axis.plot(numbers, metrics.lap_times_s, "o-", color="tab:blue")
@@ -350,26 +369,15 @@ def plot_run(metrics: EvalMetrics, world: World, path: str | Path, title: str = 
         map_axis.set_aspect("equal")
         map_axis.set_title("trajectory (top down, m)")
         map_axis.legend(loc="upper right", fontsize=8)
-        if title:
-            figure.suptitle(title)
-        figure.tight_layout()
-        _save_figure(figure, path)
-    finally:
-        pyplot.close(figure)
 
 
 def plot_latency_sweep(
     latencies_ms: list[float], results: list[EvalMetrics], path: str | Path, title: str = ""
 ) -> None:
     """What added latency costs: lap time (mean ± std), deviations and |CTE| per latency."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
     from matplotlib.ticker import MaxNLocator
 
-    figure, axes = pyplot.subplots(1, 3, figsize=(13, 4))
-    try:
+    with _png_figure(path, title, columns=3, figsize=(13, 4)) as axes:
         means = [np.nan if r.lap_time_mean_s is None else r.lap_time_mean_s for r in results]
         stds = [0.0 if r.lap_time_std_s is None else r.lap_time_std_s for r in results]
         axes[0].errorbar(latencies_ms, means, yerr=stds, fmt="o-", capsize=3)
@@ -383,9 +391,3 @@ def plot_latency_sweep(
         for axis in axes:
             axis.set_xlabel("added latency (ms)")
             axis.grid(alpha=0.3)
-        if title:
-            figure.suptitle(title)
-        figure.tight_layout()
-        _save_figure(figure, path)
-    finally:
-        pyplot.close(figure)

@@ -23,10 +23,10 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from mac_runtime.contract import (
-    CONTRACT_KEY,
     ArchSpec,
     ModelContract,
     OutputSpec,
+    contract_metadata,
     make_input_spec,
 )
 
@@ -123,7 +123,7 @@ def build_mean_channel_model(
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     model.ir_version = IR_VERSION
     if embed_contract:
-        helper.set_model_props(model, {CONTRACT_KEY: contract.to_json()})
+        helper.set_model_props(model, contract_metadata(contract))
     onnx.checker.check_model(model)
     return model
 

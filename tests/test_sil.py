@@ -27,6 +27,7 @@ from sim_harness.harness import EvalSettings, make_world, run_evaluation
 from sim_harness.metrics import format_table
 from sim_harness.runner import NS_PER_S, RealTimeSimClock, SimRunner
 from tests.onnx_models import mean_channel_model
+from tests.sim_fixtures import assert_eval_document_keys
 
 
 @pytest.fixture(scope="module")
@@ -277,18 +278,7 @@ def test_eval_cli_writes_metrics_json_and_plot(tmp_path, capsys) -> None:
     )
     assert status == 0
     document = json.loads(out.read_text())
-    for key in (
-        "laps_completed",
-        "lap_times_s",
-        "lap_time_mean_s",
-        "lap_time_std_s",
-        "deviations",
-        "collisions",
-        "response_s",
-        "cte_mean_m",
-        "loop",
-    ):
-        assert key in document
+    assert_eval_document_keys(document)
     assert document["laps_completed"] == 1 and len(document["lap_times_s"]) == 1
     assert document["loop"]["ticks"] > 200 and "infer_ms" in document["loop"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

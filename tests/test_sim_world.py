@@ -14,6 +14,7 @@ from sim_harness.expert import ExpertDriver, ExpertPilot
 from sim_harness.track import load_track
 from sim_harness.vehicle import F1TENTH_1_10
 from sim_harness.world import NS_PER_S, World
+from tests.sim_fixtures import assert_eval_document_keys
 
 CALIBRATION = Calibration()
 NEUTRAL_US = CALIBRATION.steering_us(0.0)
@@ -37,18 +38,7 @@ def test_expert_laps_clean_in_the_stated_range(spec, low_s, high_s) -> None:
     assert result.cte_mean_m < 0.1
     assert result.response_s is not None and 0.0 < result.response_s < 6.0
     document = result.document()
-    for key in (
-        "laps_completed",
-        "lap_times_s",
-        "lap_time_mean_s",
-        "lap_time_std_s",
-        "deviations",
-        "collisions",
-        "response_s",
-        "cte_mean_m",
-        "loop",
-    ):
-        assert key in document
+    assert_eval_document_keys(document)
     assert document["loop"] is None
 
 

@@ -549,109 +549,53 @@ class ResidualBlock3d(nn.Module):
         return self.activation(residual + self.shortcut(x))
 
 
-def _build_residual(
-    arch: str,
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    stages: Sequence[int],
-    dropout: float,
-    dense_units: int,
-    negative_slope: float,
-) -> nn.Module:
-    if not stages:
-        raise UserError(f"architecture {arch!r}: stages must name at least one stage width")
-    layers: list[nn.Module] = []
-    size = (seq_len, height, width)
-    in_channels = channels
-    for index, out_channels in enumerate(stages):
-        # As DonkeyCar's 3D CNN: the first stage strides (1, 3, 3); MaxPool (1, 2, 2) after
-        # every stage.
-        stride = (1, 3, 3) if index == 0 else (1, 1, 1)
-        block = ResidualBlock3d(in_channels, int(out_channels), stride, size, negative_slope)
-        size = _pooled(block.output_size)
-        _check_size(arch, f"stage {index + 1} ({out_channels}) + pool", size, f"{height}x{width}")
-        layers += [block, nn.MaxPool3d((1, 2, 2))]
-        in_channels = int(out_channels)
-    flat_features = in_channels * size[0] * size[1] * size[2]
-    head = _dense_head(flat_features, dense_units, dropout, lambda: nn.LeakyReLU(negative_slope))
-    model = Cnn3dPilot(nn.Sequential(*layers), head)
-    keras_initialise(model)
-    return model
+def _residual_builder(arch: str, default_stages: tuple[int, ...]) -> Builder:
+    """The builder of the paper's residual 3D CNN with `default_stages` stage widths
+    (cnn3d_res and its shallower and deeper variants). Every hyper-parameter is a keyword
+    with a default, as `model_kwargs` reads them from the signature."""
+
+    def build(
+        *,
+        seq_len: int,
+        channels: int,
+        height: int,
+        width: int,
+        stages: Sequence[int] = default_stages,
+        dropout: float = 0.5,
+        dense_units: int = 256,
+        negative_slope: float = KERAS_LEAKY_RELU_SLOPE,
+    ) -> nn.Module:
+        if not stages:
+            raise UserError(f"architecture {arch!r}: stages must name at least one stage width")
+        layers: list[nn.Module] = []
+        size = (seq_len, height, width)
+        in_channels = channels
+        for index, out_channels in enumerate(stages):
+            # As DonkeyCar's 3D CNN: the first stage strides (1, 3, 3); MaxPool (1, 2, 2) after
+            # every stage.
+            stride = (1, 3, 3) if index == 0 else (1, 1, 1)
+            block = ResidualBlock3d(in_channels, int(out_channels), stride, size, negative_slope)
+            size = _pooled(block.output_size)
+            _check_size(
+                arch, f"stage {index + 1} ({out_channels}) + pool", size, f"{height}x{width}"
+            )
+            layers += [block, nn.MaxPool3d((1, 2, 2))]
+            in_channels = int(out_channels)
+        flat_features = in_channels * size[0] * size[1] * size[2]
+        head = _dense_head(
+            flat_features, dense_units, dropout, lambda: nn.LeakyReLU(negative_slope)
+        )
+        model = Cnn3dPilot(nn.Sequential(*layers), head)
+        keras_initialise(model)
+        return model
+
+    build.__name__ = build.__qualname__ = f"build_{arch}"
+    return build
 
 
-def build_cnn3d_res(
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    stages: Sequence[int] = (16, 32, 64, 128),
-    dropout: float = 0.5,
-    dense_units: int = 256,
-    negative_slope: float = KERAS_LEAKY_RELU_SLOPE,
-) -> nn.Module:
-    return _build_residual(
-        "cnn3d_res",
-        seq_len=seq_len,
-        channels=channels,
-        height=height,
-        width=width,
-        stages=stages,
-        dropout=dropout,
-        dense_units=dense_units,
-        negative_slope=negative_slope,
-    )
-
-
-def build_cnn3d_res_minus(
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    stages: Sequence[int] = (16, 32, 64),
-    dropout: float = 0.5,
-    dense_units: int = 256,
-    negative_slope: float = KERAS_LEAKY_RELU_SLOPE,
-) -> nn.Module:
-    return _build_residual(
-        "cnn3d_res_minus",
-        seq_len=seq_len,
-        channels=channels,
-        height=height,
-        width=width,
-        stages=stages,
-        dropout=dropout,
-        dense_units=dense_units,
-        negative_slope=negative_slope,
-    )
-
-
-def build_cnn3d_res_plus(
-    *,
-    seq_len: int,
-    channels: int,
-    height: int,
-    width: int,
-    stages: Sequence[int] = (16, 32, 64, 128, 256),
-    dropout: float = 0.5,
-    dense_units: int = 256,
-    negative_slope: float = KERAS_LEAKY_RELU_SLOPE,
-) -> nn.Module:
-    return _build_residual(
-        "cnn3d_res_plus",
-        seq_len=seq_len,
-        channels=channels,
-        height=height,
-        width=width,
-        stages=stages,
-        dropout=dropout,
-        dense_units=dense_units,
-        negative_slope=negative_slope,
-    )
+build_cnn3d_res = _residual_builder("cnn3d_res", (16, 32, 64, 128))
+build_cnn3d_res_minus = _residual_builder("cnn3d_res_minus", (16, 32, 64))
+build_cnn3d_res_plus = _residual_builder("cnn3d_res_plus", (16, 32, 64, 128, 256))
 
 
 # DonkeyCar's config template: SEQUENCE_LENGTH = 3 (REFERENCE.md); used for every network.

@@ -28,6 +28,7 @@ from torch import nn
 
 from mac_runtime.contract import (
     CHANNEL_SETS,
+    DEFAULT_DEPTH_CLIP_M,
     ArchSpec,
     ContractError,
     ModelContract,
@@ -81,7 +82,7 @@ def contract_draft(
     arch: str,
     arch_kwargs: dict[str, Any],
     channels: str = "rgbd",
-    depth_clip_m: tuple[float, float] = (0.0, 10.0),
+    depth_clip_m: tuple[float, float] = DEFAULT_DEPTH_CLIP_M,
 ) -> dict[str, Any]:
     """The model contract of a window-mode network, without provenance (export adds it).
 

@@ -46,6 +46,7 @@ from sim_harness.harness import EvalResult, EvalSettings, make_world, run_evalua
 from sim_harness.metrics import plot_run
 from sim_harness.record import NoiseSettings, record_tub
 from sim_harness.runner import SimRunner
+from sim_harness.track import load_track
 from training.architectures import build_model, count_parameters
 from training.train import TrainConfig, TrainResult, train
 
@@ -90,6 +91,9 @@ class Recording:
     throttle_noise: float = 0.0
     noise_tau_s: float = 0.5
     seed: int = 0
+    # Drive the track the other way round: a circuit that turns mostly one way gives a pilot
+    # few turns the other way to learn from (mini_monaco runs anticlockwise).
+    reverse: bool = False
 
     @property
     def noise(self) -> NoiseSettings:
@@ -147,16 +151,16 @@ class Profile:
         return json.loads(json.dumps(document))  # tuples -> lists, as read back
 
 
-def _mixed_recordings(total_frames: int, seed: int) -> tuple[Recording, ...]:
+def _mixed_recordings(total_frames: int, seed: int, reverse: bool = False) -> tuple[Recording, ...]:
     """A clean run and three noisy ones (steering noise of 0.1-0.15, correlated over
     0.3-1.0 s; stronger noise makes the expert hit walls and the tub fills with a stuck
     car), splitting `total_frames` in four."""
     part = total_frames // 4
     return (
-        Recording(total_frames - 3 * part, 0.0, 0.0, 0.5, seed),
-        Recording(part, 0.10, 0.05, 0.5, seed + 1),
-        Recording(part, 0.15, 0.05, 0.3, seed + 2),
-        Recording(part, 0.10, 0.10, 1.0, seed + 3),
+        Recording(total_frames - 3 * part, 0.0, 0.0, 0.5, seed, reverse),
+        Recording(part, 0.10, 0.05, 0.5, seed + 1, reverse),
+        Recording(part, 0.15, 0.05, 0.3, seed + 2, reverse),
+        Recording(part, 0.10, 0.10, 1.0, seed + 3, reverse),
     )
 
 
@@ -207,7 +211,7 @@ PROFILES: dict[str, Profile] = {
         name="pilot",
         description="the shipped pilot (models/pilot.onnx): one network, mini_monaco",
         tracks=("mini_monaco",),
-        recordings=_mixed_recordings(8000, 0),
+        recordings=_mixed_recordings(8000, 0) + _mixed_recordings(8000, 10, reverse=True),
         archs=("cnn3d_res_minus",),
         height=48,
         width=64,
@@ -357,8 +361,8 @@ class Experiment:
         path = self.tub_path(track, number, size)
         # No marker but a tub: a run stopped between the rename and the marker; redo it.
         shutil.rmtree(path, ignore_errors=True)
-        settings = EvalSettings(track=track)
-        world = make_world(settings, size)
+        spec = self.reversed_track(track) if recording.reverse else track
+        world = make_world(EvalSettings(track=str(spec)), size)
         summary = record_tub(
             world,
             recording.frames,
@@ -382,6 +386,16 @@ class Experiment:
             "seed": recording.seed,
             "size": list(size),
         }
+
+    def reversed_track(self, track: str) -> Path:
+        """`track` driven the other way round, as a track file in the data folder."""
+        document = load_track(track).to_document()
+        document["centre_line"] = document["centre_line"][::-1]
+        document["name"] = f"{document['name']}_reversed"
+        document["start_s_m"] = 0.0
+        path = self.data_dir / f"{track_slug(track)}_reversed.json"
+        write_json_atomic(path, document)
+        return path
 
     def evaluate(self, track: str, pilot_maker: Any, laps: int) -> EvalResult:
         settings = EvalSettings(

@@ -16,16 +16,9 @@ import random
 from pathlib import Path
 
 from firmware_bridge import protocol as p
+from firmware_bridge.firmware_host import COUNTER_NAMES
 
 OUTPUT = Path(__file__).with_name("serial_protocol.json")
-COUNTER_NAMES = (
-    "frames",
-    "framing_errors",
-    "crc_errors",
-    "version_errors",
-    "type_errors",
-    "length_errors",
-)
 
 
 def counters(**values: int) -> dict[str, int]:
