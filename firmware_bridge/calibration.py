@@ -28,11 +28,10 @@ around 1500 us.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+from mac_runtime.atomic import write_text_atomic
 from mac_runtime.errors import UserError
 from mac_runtime.tomlfile import load_toml, reject_unknown_keys
 
@@ -208,16 +207,4 @@ def load_calibration(path: str | Path) -> Calibration:
 def save_calibration(calibration: Calibration, path: str | Path) -> None:
     """Write atomically: a temporary file in the same folder, then rename."""
     calibration.validate()
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(calibration.to_toml())
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.chmod(temporary, 0o644)  # mkstemp makes it owner-only; a config file is readable
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, calibration.to_toml())

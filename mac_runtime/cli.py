@@ -15,16 +15,14 @@ telemetry flushed, exit 0); SIGUSR1 latches the e-stop; SIGUSR2 re-arms.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 from firmware_bridge.bridge import open_bridge
 from firmware_bridge.calibration import load_calibration
+from mac_runtime.atomic import write_json_atomic
 from mac_runtime.clock import WallClock
 from mac_runtime.config import CarConfig, add_config_flags, build_config
 from mac_runtime.errors import UserError, cli_errors
@@ -63,19 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no summary on stdout")
     add_config_flags(parser)
     return parser
-
-
-def _write_json_atomically(path: Path, document: dict[str, Any]) -> None:
-    directory = path.parent if str(path.parent) else Path(".")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            json.dump(document, stream, indent=2, sort_keys=True)
-            stream.write("\n")
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _check_summary_path(summary: str | None) -> Path | None:
@@ -181,7 +166,7 @@ def drive(
         }
     )
     if summary_path is not None:
-        _write_json_atomically(summary_path, document)
+        write_json_atomic(summary_path, document, sort_keys=True)
     if not quiet:
         print(summary.text())
         for name, outcome in scheduling.items():

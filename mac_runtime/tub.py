@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mac_runtime.atomic import write_text_atomic
 from mac_runtime.errors import UserError
 
 IMAGE_KEY = "cam/image_array"
@@ -44,12 +44,6 @@ _FILE_TYPES = {"image_array": ".jpg", "depth_array": ".png"}
 
 class TubError(UserError):
     pass
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
 
 
 def image_file_name(index: int, key: str, extension: str) -> str:
@@ -128,7 +122,9 @@ class TubWriter:
             "deleted_indexes": sorted(self.deleted_indexes),
         }
         lines = [self.inputs, self.types, self.metadata, self.manifest_metadata, catalog_metadata]
-        _atomic_write(self.path / "manifest.json", "\n".join(json.dumps(x) for x in lines))
+        write_text_atomic(
+            self.path / "manifest.json", "\n".join(json.dumps(x) for x in lines), fsync=False
+        )
 
     def _open_catalog(self) -> None:
         number = self.current_index // self.max_len
@@ -190,9 +186,10 @@ class TubWriter:
 
     def _save_catalog_manifest(self) -> None:
         if self._catalog_manifest is not None:
-            _atomic_write(
+            write_text_atomic(
                 self.path / f"{self._catalog_manifest['path']}_manifest",
                 json.dumps(self._catalog_manifest),
+                fsync=False,
             )
             self._unsaved_records = 0
 

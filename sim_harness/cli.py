@@ -14,15 +14,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import json
-import os
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from firmware_bridge.calibration import Calibration, load_calibration
+from mac_runtime import atomic
 from mac_runtime.errors import UserError, cli_errors
 from sim_harness.camera import CameraConfig
 from sim_harness.track import load_track
@@ -91,15 +89,7 @@ def write_json_atomic(path: str | Path, document: Any) -> None:
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise UserError(f"{path}: no such folder {directory}")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            json.dump(document, stream, indent=2)
-            stream.write("\n")
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    atomic.write_json_atomic(path, document)
 
 
 # --- drive ---------------------------------------------------------------------------------

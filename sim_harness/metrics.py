@@ -30,9 +30,7 @@ response speed. The counting is the World's (sim_harness/world.py), so `mac-sil 
 from __future__ import annotations
 
 import contextlib
-import os
 import statistics
-import tempfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from mac_runtime.atomic import atomic_path
 from sim_harness.track import offset_polyline
 from sim_harness.world import NS_PER_S, World
 
@@ -286,16 +285,8 @@ def format_table(metrics: EvalMetrics) -> str:
 
 def _save_figure(figure: Any, path: str | Path) -> None:
     """PNG written to a temporary file then renamed, so no half-written plot is left."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=directory)
-    os.close(handle)
-    try:
+    with atomic_path(path, suffix=".png") as temporary:
         figure.savefig(temporary, dpi=110)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 @contextlib.contextmanager

@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_bridge import calibration as calibration_module
 from firmware_bridge.calibration import (
     Calibration,
     CalibrationError,
@@ -20,6 +19,7 @@ from firmware_bridge.calibration import (
     save_calibration,
     value_from_pulse,
 )
+from mac_runtime import atomic as atomic_module
 from mac_runtime.errors import UserError
 
 
@@ -142,7 +142,7 @@ def test_save_is_atomic_when_writing_fails(tmp_path: Path, monkeypatch) -> None:
     def broken_fsync(fd: int) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(calibration_module.os, "fsync", broken_fsync)
+    monkeypatch.setattr(atomic_module.os, "fsync", broken_fsync)
     changed = Calibration().with_channel(
         "steering", ChannelCalibration(low_us=1900, centre_us=1500, high_us=1100)
     )

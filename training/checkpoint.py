@@ -13,10 +13,8 @@ contract draft says how camera frames become its input; export adds the provenan
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
-import tempfile
 import warnings
 import zipfile
 from dataclasses import dataclass
@@ -26,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from mac_runtime.atomic import atomic_file
 from mac_runtime.contract import (
     CHANNEL_SETS,
     DEFAULT_DEPTH_CLIP_M,
@@ -136,18 +135,10 @@ def save_checkpoint(
         "training": dict(training),
     }
     try:
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+        with atomic_file(path, "wb") as stream:  # on disk before the rename makes it the checkpoint
+            torch.save(document, stream)
     except OSError as error:
         raise CheckpointError(f"{path}: cannot write checkpoint ({error.strerror})") from None
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            torch.save(document, stream)
-            stream.flush()
-            os.fsync(stream.fileno())  # on disk before the rename makes it the checkpoint
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _refuse_pickle(path: Path, error: Exception) -> CheckpointError:
