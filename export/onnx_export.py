@@ -27,6 +27,7 @@ import onnxruntime
 import torch
 from torch import nn
 
+from mac_runtime.atomic import FILE_MODE
 from mac_runtime.contract import (
     ContractError,
     InputSpec,
@@ -252,6 +253,7 @@ def write_and_read_back(
     reads back different from `contract`."""
     try:
         temporary.write_bytes(onnx_bytes)
+        os.chmod(temporary, FILE_MODE)  # mkstemp made it owner-only
     except OSError as error:
         raise UserError(f"{output}: cannot write ({error.strerror})") from None
     try:

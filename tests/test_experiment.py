@@ -13,6 +13,7 @@ from mac_runtime.contract import read_contract
 from mac_runtime.errors import UserError
 from training import experiment as experiment_module
 from training.experiment import PROFILES, Experiment, Recording, main, run_experiment
+from training.pilot import main as pilot_main
 
 # Two networks, one track, a few hundred frames, 1 epoch, 1 lap: the whole pipeline in
 # well under a minute.
@@ -28,7 +29,7 @@ class Interrupted(KeyboardInterrupt):
 
 
 def test_interrupted_run_resumes_without_redoing_finished_steps(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
     calls: dict[str, list[str]] = {"record": [], "train": [], "eval": []}
     real_record, real_train = experiment_module.record_tub, experiment_module.train
@@ -107,6 +108,17 @@ def test_interrupted_run_resumes_without_redoing_finished_steps(
     assert all(record.skipped for record in again.records)
     assert calls == {"record": [], "train": [], "eval": []}
 
+    # `training.pilot` on the same finished steps: its tiny network did not complete its
+    # lap, so nothing is shipped.
+    monkeypatch.setitem(PROFILES, "pilot", TINY)
+    shipped = tmp_path / "pilot.onnx"
+    capsys.readouterr()  # what the runs above printed
+    status = pilot_main(["--work", str(out), "--out", str(shipped), "--quiet"])
+    printed = capsys.readouterr()
+    assert status == 2 and not shipped.exists()
+    assert "0/1 laps" in printed.err and printed.out.startswith("rnn_gru on mini_monaco")
+    assert calls == {"record": [], "train": [], "eval": []}
+
 
 def test_rerun_with_other_settings_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "results"
@@ -119,7 +131,7 @@ def test_network_too_small_for_the_input_fails_before_any_work(tmp_path: Path) -
     profile = replace(TINY, archs=("cnn3d_res_plus",))  # needs >= 96 x 128
     with pytest.raises(UserError, match="too small"):
         run_experiment(profile, tmp_path / "results", progress=False)
-    assert not (tmp_path / "results" / "data" / "mini_monaco_0").exists()
+    assert not (tmp_path / "results").exists()
 
 
 def test_command_line_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -128,3 +140,22 @@ def test_command_line_errors_are_one_line(tmp_path: Path, capsys: pytest.Capture
     assert main(["--profile", "tiny", "--out", str(target), "--quiet"]) == 2
     assert capsys.readouterr().err.startswith("error: ")
     assert main(["--profile", "tiny", "--laps", "0", "--out", str(tmp_path / "r")]) == 2
+
+
+def test_shipped_pilot_drives_mini_monaco() -> None:
+    """models/pilot.onnx (made by `python -m training.pilot`) through the whole chain: the
+    README's first command runs 10 laps; two here keep the test short."""
+    from sim_harness.harness import EvalSettings, load_model_pilot, run_evaluation
+
+    shipped = Path(__file__).resolve().parent.parent / "models" / "pilot.onnx"
+    assert shipped.stat().st_size < 5_000_000
+    contract = read_contract(shipped)
+    assert contract.provenance["trained"] is True
+    assert "mini_monaco" in contract.provenance["dataset_id"]
+    result = run_evaluation(
+        EvalSettings(track="mini_monaco", laps=2, bridge="serial-emu"), load_model_pilot(shipped)
+    )
+    metrics = result.metrics
+    assert metrics.laps_completed == 2 and metrics.ended_by == "laps"
+    assert metrics.deviations == 0
+    assert result.link["pulses_match_calibration"]

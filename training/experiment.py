@@ -18,6 +18,19 @@ Every step writes its outputs to temporary names renamed into place and then a m
 marker, so an interrupted run (Ctrl-C, a crash, a reboot) resumes where it stopped. The
 profile is saved as `profile.json`; a rerun into the same folder with other settings is
 refused rather than mixing results.
+
+Profiles (`PROFILES`):
+
+- `quick`: both tracks, 8,000 frames per track (half of them with the circuit driven the
+  other way round: mini_monaco turns mostly left), RGB-D 48 x 64 (the +1-layer 3D CNN at
+  96 x 128, the smallest input its five pooling stages take), T = 3, up to 6 epochs, 30
+  laps per model per track. Measured on the 2-core VM: about 26 min (training 90 % of it,
+  the +1-layer network alone 10 min); see the report's step table.
+- `paper`: the paper's scale, 10,000 frames per track at 120 x 160, up to 30 epochs, 30
+  laps. Not run here; the quick report extrapolates its cost from the measured
+  throughput (about 8-10 h of training on the 2-core VM, upper bound).
+- `pilot`: the shipped `models/pilot.onnx` (`python -m training.pilot`).
+- `tiny`: a smoke test of every step in about a minute (the tests use it).
 """
 
 from __future__ import annotations
@@ -30,7 +43,6 @@ import os
 import platform
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -40,6 +52,7 @@ from typing import Any
 from tqdm import tqdm
 
 from export.cli import main as export_main
+from mac_runtime.atomic import atomic_path, write_json_atomic, write_text_atomic
 from mac_runtime.errors import UserError, cli_errors
 from sim_harness.expert import ExpertPilot
 from sim_harness.harness import EvalResult, EvalSettings, make_world, run_evaluation
@@ -164,6 +177,16 @@ def _mixed_recordings(total_frames: int, seed: int, reverse: bool = False) -> tu
     )
 
 
+def _two_noisy_recordings(frames: int, seed: int, reverse: bool = False) -> tuple[Recording, ...]:
+    """Two noisy tubs of `frames` each (every tub starts on the start line, so each must be
+    much longer than a lap, 34 s = 680 frames on mini_monaco, for the data to cover the
+    track)."""
+    return (
+        Recording(frames, 0.10, 0.05, 0.5, seed, reverse),
+        Recording(frames, 0.15, 0.05, 0.3, seed + 1, reverse),
+    )
+
+
 TRACKS = ("mini_monaco", "generated")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
@@ -183,22 +206,22 @@ PROFILES: dict[str, Profile] = {
     ),
     "quick": Profile(
         name="quick",
-        description="every architecture and track at reduced size, fits 45 min on 2 cores",
+        description="every architecture on both tracks at reduced size; 45 min on 2 cores",
         tracks=TRACKS,
-        recordings=_mixed_recordings(2000, 1),
-        height=60,
-        width=80,
-        epochs=4,
+        recordings=_two_noisy_recordings(2000, 1) + _two_noisy_recordings(2000, 11, reverse=True),
+        height=48,
+        width=64,
+        epochs=6,
         patience=2,
-        eval_laps=10,
-        expert_laps=10,
+        eval_laps=30,
+        expert_laps=30,
         input_overrides=(("cnn3d_res_plus", 96, 128),),
     ),
     "paper": Profile(
         name="paper",
         description="the paper's scale: ~10k frames per track, 160 x 120 RGB-D, 30 laps",
         tracks=TRACKS,
-        recordings=_mixed_recordings(10_000, 1),
+        recordings=_two_noisy_recordings(2500, 1) + _two_noisy_recordings(2500, 11, reverse=True),
         height=120,
         width=160,
         epochs=30,
@@ -237,26 +260,17 @@ def track_slug(track: str) -> str:
     return track.replace(":", "-").replace("/", "_").replace(".json", "")
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
-def write_json_atomic(path: Path, document: Any) -> None:
-    write_text_atomic(path, json.dumps(document, indent=2) + "\n")
-
-
 class Experiment:
     """The steps of one profile in one output folder."""
 
-    def __init__(self, profile: Profile, out: str | Path, progress: bool = True) -> None:
+    def __init__(
+        self, profile: Profile, out: str | Path, progress: bool = True, command: str | None = None
+    ) -> None:
         self.profile = profile
+        # The command that made (and resumes) this run, for the report.
+        self.command = command or (
+            f"python -m training.experiment --profile {profile.name} --out {out}"
+        )
         self.out = Path(out)
         self.progress = progress
         self.records: list[StepRecord] = []
@@ -268,20 +282,12 @@ class Experiment:
 
     # --- bookkeeping ---------------------------------------------------------------------
     def prepare(self) -> None:
-        """Create the folders; save the profile, or check it against the saved one."""
+        """Check the profile (every network takes its input size; an earlier run in the
+        folder had the same settings), then create the folders and save the profile."""
         if self.out.exists() and not self.out.is_dir():
             raise UserError(f"{self.out}: is a file; give a folder for the results")
-        if not self.out.parent.is_dir() and str(self.out.parent):
+        if str(self.out.parent) and not self.out.parent.is_dir():
             raise UserError(f"{self.out}: folder {self.out.parent} does not exist")
-        for folder in (
-            self.out,
-            self.data_dir,
-            self.models_dir,
-            self.eval_dir,
-            self.steps_dir,
-            self.figures_dir,
-        ):
-            folder.mkdir(exist_ok=True)
         for arch in self.profile.archs:  # a size a network cannot take fails now, not later
             height, width = self.profile.input_size(arch)
             build_model(
@@ -304,7 +310,16 @@ class Experiment:
                     f"{self.out} holds a run of profile {saved.get('name')!r} with other "
                     f"settings ({', '.join(changed)}); give another --out or remove the folder"
                 )
-        else:
+        for folder in (
+            self.out,
+            self.data_dir,
+            self.models_dir,
+            self.eval_dir,
+            self.steps_dir,
+            self.figures_dir,
+        ):
+            folder.mkdir(exist_ok=True)
+        if not saved_path.is_file():
             write_json_atomic(saved_path, document)
 
     def marker_path(self, step: str) -> Path:
@@ -716,18 +731,61 @@ def plot_lap_times(experiment: Experiment, path: Path) -> bool:
 
 
 def _save_png(figure: Any, path: Path) -> None:
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(handle)
-    try:
+    with atomic_path(path, suffix=".png") as temporary:
         figure.savefig(temporary, format="png")
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def _step_kind(step: str) -> str:
     return step.split(":", 1)[0]
+
+
+def paper_estimate(experiment: Experiment) -> str:
+    """What the `paper` profile would cost, extrapolated from this run's measured training
+    throughput: time per window scales with the pixels of a frame, and training time with
+    windows x epochs (an upper bound: early stopping usually ends sooner)."""
+    profile, paper = experiment.profile, PROFILES["paper"]
+    if profile.name == "paper":
+        return "(this is the paper profile: the step costs above are measured)"
+    paper_windows = 0.8 * paper.frames_per_track * len(paper.tracks)
+    lines = [
+        "| Model | Measured here (windows/s at input) | Paper input | Estimated windows/s | "
+        f"Estimated training, {paper.epochs} epochs (h) |",
+        "|---|---|---|---|---|",
+    ]
+    total_s = 0.0
+    for arch in profile.archs:
+        marker = experiment.finished(f"train:{arch}")
+        if marker is None or arch not in paper.archs:
+            continue
+        summary = marker["summary"]
+        measured = float(summary["samples_per_s"])
+        height, width = paper.input_size(arch)
+        rate = measured * (summary["height"] * summary["width"]) / (height * width)
+        # + a validation pass per epoch (a quarter as many windows, forward only: ~1/3 cost)
+        seconds = paper.epochs * paper_windows * (1 + 0.25 / 3) / rate
+        total_s += seconds
+        lines.append(
+            f"| {arch} | {measured:.0f} at {summary['height']}x{summary['width']} | "
+            f"{height}x{width} | {rate:.0f} | {seconds / 3600:.1f} |"
+        )
+    laps_s = 0.0
+    for track in paper.tracks:
+        expert = _load_eval(experiment, "expert", track)
+        if expert and expert["lap_time_mean_s"]:
+            laps_s += expert["lap_time_mean_s"] * paper.eval_laps
+    # Evaluation: lockstep runs about 20-60x faster than real time here; take 20x.
+    evaluation_s = laps_s * (len(paper.archs) + 1) / 20.0
+    lines += [
+        "",
+        f"Paper profile ({paper.frames_per_track} frames per track, "
+        f"{paper.height}x{paper.width}, up to {paper.epochs} epochs, {paper.eval_laps} laps): "
+        f"about **{total_s / 3600:.0f} h of training** on this machine at the throughput "
+        f"measured here, plus about {evaluation_s / 60:.0f} min of evaluation and a few "
+        "minutes of recording. Early stopping (patience "
+        f"{paper.patience}) usually ends training well before {paper.epochs} epochs; a GPU "
+        "(`TrainConfig.device`) cuts the training to minutes.",
+    ]
+    return "\n".join(lines)
 
 
 def timing_table(experiment: Experiment) -> str:
@@ -797,8 +855,7 @@ def write_report(experiment: Experiment) -> Path:
     lines = [
         f"# Experiment `{profile.name}`: {profile.description}",
         "",
-        f"Command: `python -m training.experiment --profile {profile.name} "
-        f"--out {experiment.out}`  ",
+        f"Command: `{experiment.command}`  ",
         f"Written {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())} on "
         f"{platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()}); "
         f"all steps {total / 60:.1f} min, of which this invocation ran {ran / 60:.1f} min.",
@@ -860,6 +917,10 @@ def write_report(experiment: Experiment) -> Path:
         "## What each step cost",
         "",
         timing_table(experiment),
+        "",
+        "## The paper profile: estimated cost",
+        "",
+        paper_estimate(experiment),
         "",
     ]
     path = experiment.out / "report.md"

@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from mac_runtime.atomic import atomic_path
 from mac_runtime.errors import UserError, cli_errors
 from training.experiment import PROFILES, Experiment, track_slug
 
@@ -59,7 +58,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.out.parent.is_dir():
         raise UserError(f"{args.out}: folder {args.out.parent} does not exist")
     args.work.parent.mkdir(parents=True, exist_ok=True)
-    experiment = Experiment(profile, args.work, progress=not args.quiet)
+    command = f"python -m training.pilot --work {args.work} --out {args.out}"
+    experiment = Experiment(profile, args.work, progress=not args.quiet, command=command)
     report = experiment.run()
     arch = profile.archs[0]
     document = json.loads(
@@ -73,14 +73,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"({document['ended_by']}); {args.out} left as it was"
         )
     source = experiment.models_dir / f"{arch}.onnx"
-    handle, temporary = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
-    os.close(handle)
-    try:
+    with atomic_path(args.out, suffix=".onnx") as temporary:
         shutil.copyfile(source, temporary)
-        os.replace(temporary, args.out)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)")
     return 0
 
