@@ -93,9 +93,14 @@ def write_tub(path: Path, frames: int = TUB_FRAMES) -> Path:
     return path
 
 
-def make_loop(model: Path, tub: Path, clock, telemetry: Telemetry | None = None) -> ControlLoop:
+CAMERA_HZ = 30.0
+
+
+def make_loop(
+    model: Path, tub: Path, clock, telemetry: Telemetry | None = None, rate_hz: float = 20.0
+) -> ControlLoop:
     pilot = load_pilot(model)
-    source = ReplaySource(f"replay:{tub}?loop=true&preload=true", clock)
+    source = ReplaySource(f"replay:{tub}?loop=true&preload=true&rate={rate_hz:g}", clock)
     bridge = NullBridge("null://", clock)
     return ControlLoop(LoopConfig(), pilot, source, bridge, clock, SafetyLimits(), telemetry)
 
@@ -187,7 +192,10 @@ def start_up(model: Path, tub: Path, work: Path) -> dict[str, Any]:
 def wall_clock(model: Path, tub: Path, ticks: int) -> dict[str, Any]:
     clock = WallClock(spin_ns=1_000_000)
     telemetry = MemoryTelemetry()
-    summary = make_loop(model, tub, clock, telemetry).run(ticks=ticks)
+    # Frames free-run at 30 Hz, as a USB camera does, unsynchronised with the 20 Hz loop: a
+    # 20 Hz replay in an unlucky phase hands the loop frames up to 50 ms old, older than the
+    # fixed latency allows, and every such tick would count as a deadline miss.
+    summary = make_loop(model, tub, clock, telemetry, rate_hz=CAMERA_HZ).run(ticks=ticks)
     records = [r for r in telemetry.records[:-1] if r.command.reason.value != "shutdown"]
     tick_numbers = np.array([r.tick for r in records], dtype=np.float64)
     emits = np.array([r.emit_ns for r in records], dtype=np.float64)
@@ -203,6 +211,8 @@ def wall_clock(model: Path, tub: Path, ticks: int) -> dict[str, Any]:
         "skipped_ticks": summary.skipped_ticks,
         "deadline_misses": summary.deadline_misses,
         "infer_ms": summary.infer_ms.to_dict(),
+        "camera_hz": CAMERA_HZ,
+        "frame_age_ms": summary.frame_age_ms.to_dict(),
     }
 
 
@@ -286,7 +296,8 @@ def main() -> int:
         f"{wall['drift_ppm']} ppm, last tick emitted {wall['last_tick_late_ms']} ms after its "
         f"deadline; emit lateness p50 {wall['emit_lateness_us']['p50']} us, p99 "
         f"{wall['emit_lateness_us']['p99']} us, max {wall['emit_lateness_us']['max']} us; "
-        f"skipped {wall['skipped_ticks']}, deadline misses {wall['deadline_misses']}"
+        f"skipped {wall['skipped_ticks']}, deadline misses {wall['deadline_misses']} "
+        f"(camera {wall['camera_hz']:g} Hz, frame age p99 {wall['frame_age_ms']['p99']} ms)"
     )
     print(
         f"relative sleep (DonkeyCar), {reference['ticks']} ticks: drift "
