@@ -280,7 +280,13 @@ def format_table(metrics: EvalMetrics) -> str:
                     )
                 )
     width = max(len(name) for name, _ in rows)
-    return "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+    summary = "\n".join(f"{name:<{width}}  {value}" for name, value in rows)
+    if not metrics.lap_times_s:
+        return summary
+    laps = "\n".join(
+        f"{number:>4}  {seconds:8.2f}" for number, seconds in enumerate(metrics.lap_times_s, 1)
+    )
+    return f"{summary}\n\n lap  time (s)\n{laps}"
 
 
 def _save_figure(figure: Any, path: str | Path) -> None:

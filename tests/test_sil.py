@@ -284,6 +284,8 @@ def test_eval_cli_writes_metrics_json_and_plot(tmp_path, capsys) -> None:
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = capsys.readouterr().out
     assert "laps completed" in table and "lap time" in table and "infer ms" in table
+    lap_rows = table.split(" lap  time (s)\n", 1)[1].split()
+    assert lap_rows == ["1", f"{document['lap_times_s'][0]:.2f}"]
 
 
 def test_eval_cli_bad_model_is_one_line_error(tmp_path, capsys) -> None:
