@@ -31,19 +31,38 @@ OPTIONAL_SUBCOMMAND_MODULES = ("sim_harness.eval_cli",)
 
 
 # --- shared options ------------------------------------------------------------------------
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def add_car_arguments(parser: argparse.ArgumentParser) -> None:
+    """--vehicle, --calibration and --seed: the simulated car, whatever drives it."""
+    parser.add_argument(
+        "--vehicle", default="donkey_1_16", choices=sorted(PRESETS), help="vehicle preset"
+    )
+    parser.add_argument("--calibration", help="calibration.toml (default: 1000-2000 us)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of camera and noise")
+
+
+def calibration_from_args(args: argparse.Namespace) -> Calibration:
+    return load_calibration(args.calibration) if args.calibration else Calibration()
+
+
 def add_world_arguments(parser: argparse.ArgumentParser, track_required: bool = True) -> None:
-    """--track, --vehicle, --calibration, --seed and the camera options."""
+    """--track, the car options and the camera options."""
     parser.add_argument(
         "--track",
         required=track_required,
         default=None if track_required else "mini_monaco",
         help="mini_monaco, generated[:SEED] or a track JSON file (docs/tracks.md)",
     )
-    parser.add_argument(
-        "--vehicle", default="donkey_1_16", choices=sorted(PRESETS), help="vehicle preset"
-    )
-    parser.add_argument("--calibration", help="calibration.toml (default: 1000-2000 us)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of camera and noise")
+    add_car_arguments(parser)
     camera = parser.add_argument_group("camera")
     defaults = CameraConfig()
     camera.add_argument("--width", type=int, default=defaults.width)
@@ -73,11 +92,10 @@ def camera_config_from_args(args: argparse.Namespace) -> CameraConfig:
 
 
 def world_from_args(args: argparse.Namespace) -> World:
-    calibration = load_calibration(args.calibration) if args.calibration else Calibration()
     return World(
         load_track(args.track),
         vehicle_params=preset(args.vehicle),
-        calibration=calibration,
+        calibration=calibration_from_args(args),
         camera_config=camera_config_from_args(args),
         seed=args.seed,
     )
@@ -93,19 +111,12 @@ def write_json_atomic(path: str | Path, document: Any) -> None:
 
 
 # --- drive ---------------------------------------------------------------------------------
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
-    return value
-
-
 def add_drive_parser(subparsers: Any) -> None:
     parser = subparsers.add_parser("drive", help="drive laps in the simulator")
     parser.add_argument(
         "--expert", action="store_true", help="the expert driver (pure pursuit), state-based"
     )
-    parser.add_argument("--laps", type=_positive_int, default=3)
+    parser.add_argument("--laps", type=positive_int, default=3)
     parser.add_argument("--hz", type=float, default=20.0, help="control rate")
     parser.add_argument(
         "--push-m", type=float, default=0.3, help="lateral push after the laps (0: none)"
@@ -147,7 +158,7 @@ def run_drive(args: argparse.Namespace) -> int:
 # --- record --------------------------------------------------------------------------------
 def add_record_parser(subparsers: Any) -> None:
     parser = subparsers.add_parser("record", help="record a tub driven by the expert")
-    parser.add_argument("--frames", type=_positive_int, required=True)
+    parser.add_argument("--frames", type=positive_int, required=True)
     parser.add_argument("--out", required=True, help="new tub folder")
     parser.add_argument(
         "--noise",

@@ -22,10 +22,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from firmware_bridge.calibration import Calibration, load_calibration
 from mac_runtime.errors import UserError
 from mac_runtime.loop import LoopConfig
 from mac_runtime.policy import Pilot
+from sim_harness.cli import add_car_arguments, calibration_from_args, positive_int
 from sim_harness.harness import (
     BRIDGES,
     DEFAULT_PUSH_M,
@@ -46,19 +46,8 @@ from sim_harness.metrics import (
     plot_run,
 )
 from sim_harness.runner import SimRunner
-from sim_harness.vehicle import PRESETS
 
 DEFAULT_LATENCIES_MS = (0.0, 50.0, 100.0, 150.0)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
-    return value
 
 
 def _latencies(text: str) -> list[float]:
@@ -82,7 +71,7 @@ def _add_common(parser: argparse.ArgumentParser, default_laps: int) -> None:
     parser.add_argument(
         "--track", required=True, help="mini_monaco, generated[:SEED] or a track JSON file"
     )
-    parser.add_argument("--laps", type=_positive_int, default=default_laps)
+    parser.add_argument("--laps", type=positive_int, default=default_laps)
     parser.add_argument(
         "--mode",
         choices=MODES,
@@ -96,15 +85,11 @@ def _add_common(parser: argparse.ArgumentParser, default_laps: int) -> None:
         help="serial-emu: serial bridge + firmware emulator (the whole chain); can-emu: CAN "
         "bridge + node emulator; direct: pulses straight to the simulated servo/ESC",
     )
-    parser.add_argument(
-        "--vehicle", choices=sorted(PRESETS), default="donkey_1_16", help="vehicle preset"
-    )
-    parser.add_argument("--calibration", help="calibration.toml (default: 1000-2000 us)")
-    parser.add_argument("--seed", type=int, default=0, help="camera variation seed")
+    add_car_arguments(parser)
     parser.add_argument(
         "--variation", action="store_true", help="vary lighting and colours per frame"
     )
-    parser.add_argument("--threads", type=_positive_int, default=1, help="onnxruntime threads")
+    parser.add_argument("--threads", type=positive_int, default=1, help="onnxruntime threads")
     parser.add_argument(
         "--loop-latency-ms",
         type=float,
@@ -182,7 +167,7 @@ def _check_output(path: str | None, flag: str) -> None:
 
 
 def _settings(args: argparse.Namespace, latency_ms: float) -> EvalSettings:
-    calibration = load_calibration(args.calibration) if args.calibration else Calibration()
+    calibration = calibration_from_args(args)
     try:
         loop = LoopConfig(latency_ms=args.loop_latency_ms)
         limits = replace(SIM_LIMITS, throttle_max=args.throttle_max)
