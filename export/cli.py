@@ -29,7 +29,7 @@ from export.onnx_export import (
 )
 from export.stream_export import export_stream_file, stream_summary
 from mac_runtime.contract import CHANNEL_SETS, ContractError, ModelContract
-from mac_runtime.errors import UserError, cli_errors
+from mac_runtime.errors import UsageErrorParser, UserError, cli_errors
 from training.architectures import (
     ARCHITECTURES,
     arch_info,
@@ -49,15 +49,8 @@ from training.checkpoint import (
 MIN_OPSET, MAX_OPSET = 9, 20
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad usage as a UserError (one line, exit 2)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UserError(f"{message} (see mac-export --help)")
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = UsageErrorParser(
         prog="mac-export",
         description="Export a trained pilot checkpoint (or an untrained architecture) to ONNX "
         "with the model contract, after checking onnxruntime agrees with torch.",

@@ -43,7 +43,7 @@ from firmware_bridge.calibration import (
     value_from_pulse,
 )
 from mac_runtime.clock import Clock, WallClock
-from mac_runtime.errors import UserError, cli_errors
+from mac_runtime.errors import UsageErrorParser, UserError, cli_errors
 from mac_runtime.messages import Command, Reason
 
 NS_PER_S = 1_000_000_000
@@ -715,7 +715,7 @@ def command_emulate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mac-bench", description=__doc__.splitlines()[0])
+    parser = UsageErrorParser(prog="mac-bench", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
 
     def bridge_command(name: str, help_text: str, epilog: str = "") -> argparse.ArgumentParser:

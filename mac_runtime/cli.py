@@ -25,7 +25,7 @@ from firmware_bridge.calibration import load_calibration
 from mac_runtime.atomic import write_json_atomic
 from mac_runtime.clock import WallClock
 from mac_runtime.config import CarConfig, add_config_flags, build_config
-from mac_runtime.errors import UserError, cli_errors
+from mac_runtime.errors import UsageErrorParser, UserError, cli_errors
 from mac_runtime.loop import (
     ControlLoop,
     apply_scheduling,
@@ -39,15 +39,8 @@ from mac_runtime.telemetry import TubTelemetry
 EXIT_RUNTIME_FAILURE = 1
 
 
-class _Parser(argparse.ArgumentParser):
-    """Usage errors as one line, like every other start-up error."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UserError(f"{message}; see mac-run --help")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = UsageErrorParser(
         prog="mac-run",
         description="Drive the car: frames -> pilot -> safety governor -> motor bridge, "
         "at a fixed rate and a fixed latency.",

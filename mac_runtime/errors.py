@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Callable
 from functools import wraps
-from typing import TypeVar
+from typing import NoReturn, TypeVar
 
 EXIT_USAGE = 2
 
 
 class UserError(Exception):
     """Bad input from the user: say what was wrong, where, and what to do. No traceback."""
+
+
+class UsageErrorParser(argparse.ArgumentParser):
+    """argparse whose bad-usage errors are one `error: ...` line and exit 2, like every
+    other bad input, instead of a usage block. Subcommand parsers inherit it."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserError(f"{message}; see {self.prog} --help")
 
 
 F = TypeVar("F", bound=Callable[..., int])

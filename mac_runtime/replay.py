@@ -29,6 +29,9 @@ from mac_runtime.tub import DEPTH_KEY, IMAGE_KEY, TubReader
 DEFAULT_RATE_HZ = 20.0  # DonkeyCar records at DRIVE_LOOP_HZ = 20
 
 
+WAKE_JITTER_NS = 500_000  # 0.5 ms, well below any frame period
+
+
 class ReplaySource(FrameSource):
     def __init__(self, url: str, clock: Clock) -> None:
         super().__init__(url, clock)
@@ -106,7 +109,11 @@ class ReplaySource(FrameSource):
         now = self.clock.now_ns()
         if self._start_ns is None:
             self._start_ns = now
-        position = (now - self._start_ns) // self.period_ns
+        # The clock is anchored at the first request, which a loop makes a little late (its
+        # first tick runs cold code); a later tick that wakes those microseconds earlier
+        # would get the previous record again and the tub would take a tick more to play.
+        # So a record is served up to WAKE_JITTER_NS before it is due.
+        position = (now - self._start_ns + WAKE_JITTER_NS) // self.period_ns
         count = len(self._records)
         if not self.loop and position >= count - 1:
             self.exhausted = True  # the last frame: nothing new will come
@@ -117,7 +124,7 @@ class ReplaySource(FrameSource):
         rgb, depth = self._decoded[index] if self.preload else self._decode(index)
         self._frame = RgbdFrame(
             sequence=position,
-            capture_ns=self._start_ns + position * self.period_ns,
+            capture_ns=min(self._start_ns + position * self.period_ns, now),  # never ahead
             rgb=rgb,
             depth=depth,
         )

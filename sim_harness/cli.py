@@ -21,7 +21,7 @@ from typing import Any
 
 from firmware_bridge.calibration import Calibration, load_calibration
 from mac_runtime import atomic
-from mac_runtime.errors import UserError, cli_errors
+from mac_runtime.errors import UsageErrorParser, UserError, cli_errors
 from sim_harness.camera import CameraConfig
 from sim_harness.track import load_track
 from sim_harness.vehicle import PRESETS, preset
@@ -192,7 +192,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [add_drive_parser, add_record_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = UsageErrorParser(
         prog="mac-sil", description="Software-in-the-loop: the car simulator and its tools."
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

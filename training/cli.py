@@ -14,10 +14,10 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import Any, NoReturn
+from typing import Any
 
 import training.causal  # noqa: F401 - registers the causal architectures (cnn3d_*_causal)
-from mac_runtime.errors import EXIT_USAGE, UserError, cli_errors
+from mac_runtime.errors import EXIT_USAGE, UsageErrorParser, UserError, cli_errors
 from training.architectures import ARCHITECTURES
 from training.train import (
     DEFAULT_BATCH_SIZE,
@@ -35,13 +35,6 @@ from training.train import (
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad command line as one `error: ...` line (exit 2)."""
-
-    def error(self, message: str) -> NoReturn:
-        raise UserError(f"{message}; see mac-train --help")
-
-
 def _hyper_parameter(text: str) -> tuple[str, Any]:
     key, separator, value = text.partition("=")
     if not separator or not key:
@@ -53,7 +46,7 @@ def _hyper_parameter(text: str) -> tuple[str, Any]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = UsageErrorParser(
         prog="mac-train",
         description="Train a behaviour-cloning pilot on tub v2 driving logs (ours with depth, "
         "or DonkeyCar's own RGB-only tubs) and write a checkpoint for mac-export.",
