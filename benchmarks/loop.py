@@ -7,7 +7,9 @@
 Per architecture (untrained weights from `mac-export --arch NAME --untrained`, RGB-D
 120x160; `NAME:T` for another window length):
 
-- lockstep: `--ticks` ticks on a virtual clock, replay source (preloaded, looping), null
+- lockstep: `--ticks` ticks on a virtual clock, replay source (looping, decoding and
+  preprocessing ahead on its own thread as in mac-run; then once more preloaded, the pilot
+  preprocessing on the loop thread), null
   bridge, no telemetry: loop overhead per tick (everything outside the pilot's inference)
   p50/p99/max against the 0.3 ms goal, and inference time for scale; the same run again
   timed in the thread's CPU time (`cpu p99`: what the tick's work costs when other
@@ -121,9 +123,14 @@ def make_loop(
     telemetry: Telemetry | None = None,
     rate_hz: float = 20.0,
     stopwatch=time.perf_counter_ns,
+    preload: bool = True,
 ) -> ControlLoop:
+    """`preload=False`: the replay decodes (and preprocesses for the pilot) ahead on its own
+    thread, as in mac-run; `preload=True`: every record decoded at open, the pilot
+    preprocesses on the loop thread."""
     pilot = load_pilot(model)
-    source = ReplaySource(f"replay:{tub}?loop=true&preload=true&rate={rate_hz:g}", clock)
+    options = f"loop=true&preload={'true' if preload else 'false'}&rate={rate_hz:g}"
+    source = ReplaySource(f"replay:{tub}?{options}", clock)
     bridge = NullBridge("null://", clock)
     return ControlLoop(
         LoopConfig(), pilot, source, bridge, clock, SafetyLimits(), telemetry, stopwatch=stopwatch
@@ -151,14 +158,24 @@ class AllocationProbe(Telemetry):
 
 
 def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
-    summary = make_loop(model, tub, VirtualClock()).run(ticks=ticks)
+    loop = make_loop(model, tub, VirtualClock(), preload=False)
+    summary = loop.run(ticks=ticks)
+    preparer = loop.pilot.preparer
     results: dict[str, Any] = {
         "ticks": ticks,
         "overhead_ms": summary.overhead_ms.to_dict(),
         "infer_ms": summary.infer_ms.to_dict(),
+        "prepared_ahead": round(preparer.taken / max(summary.inferences, 1), 3),
     }
-    in_cpu_time = make_loop(model, tub, VirtualClock(), stopwatch=time.thread_time_ns)
+    loop.source.close()
+    in_cpu_time = make_loop(
+        model, tub, VirtualClock(), stopwatch=time.thread_time_ns, preload=False
+    )
     results["overhead_cpu_ms"] = in_cpu_time.run(ticks=ticks).overhead_ms.to_dict()
+    in_cpu_time.source.close()
+    # The same run with the frames preloaded: the pilot preprocesses on the loop thread.
+    preloaded = make_loop(model, tub, VirtualClock()).run(ticks=ticks)
+    results["overhead_preloaded_ms"] = preloaded.overhead_ms.to_dict()
     telemetry_path = Path(tempfile.mkdtemp(dir=work, prefix="telemetry_"))
     with TubTelemetry(telemetry_path / "tub") as telemetry:
         with_tub = make_loop(model, tub, VirtualClock(), telemetry).run(ticks=1_000)
@@ -350,11 +367,16 @@ def main() -> int:
         wall_model, tub, args.reference_ticks
     )
 
-    print(f"\nlockstep, {args.ticks} ticks per architecture (virtual clock, replay, null bridge)")
+    print(
+        f"\nlockstep, {args.ticks} ticks per architecture (virtual clock, replay decoding and "
+        "preprocessing ahead as in mac-run, null bridge; 'preload p99': frames preloaded, "
+        "preprocessed on the loop thread)"
+    )
     print(
         f"{'arch':<12} {'infer p50':>9} {'overhead p50':>12} {'p99':>7} {'max':>7} "
-        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'+tub p99':>8} {'kept B/tick':>11} "
-        f"{'transient kB':>12} {'RSS MB':>7} {'1st cmd s':>9}"
+        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'ahead':>5} {'preload p99':>11} "
+        f"{'+tub p99':>8} {'kept B/tick':>11} {'transient kB':>12} {'RSS MB':>7} "
+        f"{'1st cmd s':>9}"
     )
     for arch, entry in results["architectures"].items():
         overhead = entry["overhead_ms"]
@@ -364,6 +386,7 @@ def main() -> int:
             f"{overhead['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
             f"{entry['overhead_cpu_ms']['p99']:>7.4f} "
             f"{entry['overhead_cpu_ms']['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
+            f"{entry['prepared_ahead']:>5.2f} {entry['overhead_preloaded_ms']['p99']:>11.4f} "
             f"{entry['overhead_with_telemetry_ms']['p99']:>8.3f} "
             f"{entry['retained_bytes_per_tick']:>11.1f} "
             f"{entry['transient_bytes_per_tick']['max'] / 1024:>12.1f} "

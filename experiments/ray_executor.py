@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.engine import Finished, Started
-from experiments.steps import Step, StepContext, run_work
+from experiments.steps import Step, StepContext, critical_path_costs, run_work
 from mac_runtime.errors import UserError
 
 # Enough for the steps' summaries (kilobytes); Ray's default takes 30 % of the memory.
@@ -120,9 +120,12 @@ class RayExecutor:
         # What the pending steps need and no pending step makes: finished by an earlier run.
         done = {need for step in steps for need in step.needs if need not in pending}
         running: dict[Any, Step] = {}
+        # Ray starts queued tasks in the order they were submitted: the longest chain first.
+        priority = critical_path_costs(steps)
         try:
             while waiting or running:
-                for step in [s for s in waiting if all(need in done for need in s.needs)]:
+                ready = [s for s in waiting if all(need in done for need in s.needs)]
+                for step in sorted(ready, key=lambda s: -priority[s.name]):
                     waiting.remove(step)
                     reference = task.options(num_cpus=step.cpus, name=step.name).remote(step, quiet)
                     running[reference] = step

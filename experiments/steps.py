@@ -22,7 +22,7 @@ import contextlib
 import hashlib
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -59,6 +59,9 @@ class Step:
     args: tuple[Any, ...]  # plain values, the arguments of the kind's work
     needs: tuple[str, ...] = ()  # steps whose outputs this one reads
     cpus: int = 1  # threads it runs (torch, onnxruntime, OpenCV); a Ray task declares them
+    # Rough CPU seconds at one thread (`estimated_cost`): only to start the longest chain
+    # of steps first when several can run at once; it changes no result.
+    cost: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,31 @@ def tubs_for(profile: Profile, workspace: Workspace, arch: str) -> list[Path]:
     ]
 
 
+# Throughputs at one thread on the 2-core x86 VM (docs/experiment.md, "time per step"), at
+# 48 x 64; a step at a larger input costs in proportion to its pixels.
+RECORD_FRAMES_PER_S = 500.0
+TRAIN_WINDOWS_PER_S = 300.0
+EVAL_REAL_TIME_FACTOR = 10.0
+EXPERT_REAL_TIME_FACTOR = 20.0
+LAP_SECONDS = 35.0
+REFERENCE_PIXELS = 48 * 64
+
+
+def estimated_cost(profile: Profile, kind: str, size: tuple[int, int]) -> float:
+    """A step's rough CPU seconds at one thread, for ordering work only."""
+    scale = size[0] * size[1] / REFERENCE_PIXELS
+    if kind == "record":
+        return profile.frames_per_track / len(profile.recordings) / RECORD_FRAMES_PER_S * scale
+    if kind == "train":
+        windows = profile.frames_per_track * len(profile.tracks)
+        return windows * profile.epochs / TRAIN_WINDOWS_PER_S * scale
+    if kind == "expert":
+        return profile.expert_laps * LAP_SECONDS / EXPERT_REAL_TIME_FACTOR
+    if kind == "eval":
+        return profile.eval_laps * LAP_SECONDS / EVAL_REAL_TIME_FACTOR * scale
+    return 1.0
+
+
 def plan(profile: Profile, workspace: Workspace) -> list[Step]:
     """Every step of `profile`, each after the steps it needs."""
     steps: list[Step] = []
@@ -103,10 +131,12 @@ def plan(profile: Profile, workspace: Workspace) -> list[Step]:
         for track in profile.tracks:
             for number in range(len(profile.recordings)):
                 name = workspace.tub_path(track, number, size, base_size(profile)).name
-                steps.append(Step(f"record:{name}", "record", (track, number, size)))
+                cost = estimated_cost(profile, "record", size)
+                steps.append(Step(f"record:{name}", "record", (track, number, size), cost=cost))
                 recorded.setdefault(size, []).append(f"record:{name}")
     for track in profile.tracks:
-        steps.append(Step(f"expert:{track_slug(track)}", "expert", (track,)))
+        cost = estimated_cost(profile, "expert", base_size(profile))
+        steps.append(Step(f"expert:{track_slug(track)}", "expert", (track,), cost=cost))
     for run in training_runs(profile):
         size = profile.input_size(run.arch)
         train_step = f"train:{run.name}"
@@ -118,6 +148,7 @@ def plan(profile: Profile, workspace: Workspace) -> list[Step]:
                 (run.arch, run.seed),
                 tuple(recorded[size]),
                 profile.threads,
+                estimated_cost(profile, "train", size),
             )
         )
         steps.append(
@@ -131,9 +162,25 @@ def plan(profile: Profile, workspace: Workspace) -> list[Step]:
                     (run.arch, run.seed, track),
                     (export_step,),
                     EVAL_THREADS,
+                    estimated_cost(profile, "eval", size),
                 )
             )
     return steps
+
+
+def critical_path_costs(steps: Sequence[Step]) -> dict[str, float]:
+    """Each step's cost plus the costliest chain of steps that need it: start the highest
+    first and the run's longest chain (at the standard profile, the +1-layer network at
+    96 x 128) does not wait behind shorter work."""
+    dependents: dict[str, list[Step]] = {}
+    for step in steps:
+        for need in step.needs:
+            dependents.setdefault(need, []).append(step)
+    costs: dict[str, float] = {}
+    for step in reversed(steps):  # a plan lists every step after the steps it needs
+        after = [costs[other.name] for other in dependents.get(step.name, ())]
+        costs[step.name] = step.cost + max(after, default=0.0)
+    return costs
 
 
 # --- the work ----------------------------------------------------------------------------

@@ -33,6 +33,7 @@ import numpy as np
 
 from mac_runtime.clock import Clock
 from mac_runtime.errors import UserError
+from mac_runtime.frame_prep import FramePreparer
 from mac_runtime.messages import RgbdFrame
 from mac_runtime.sources import FrameSource
 
@@ -132,6 +133,7 @@ class LiveSource(FrameSource):
             if capture_ns is None:
                 capture_ns = self.clock.now_ns()
             freeze(grabbed.rgb, grabbed.depth)
+            self._prepare(grabbed.rgb, grabbed.depth)
             frame = RgbdFrame(self._sequence, capture_ns, grabbed.rgb, grabbed.depth)
             self._sequence += 1
             with self._lock:
@@ -271,6 +273,8 @@ class PacedSource(FrameSource):
                     self._finished = True
                     self._condition.notify_all()
                 return
+            freeze(recorded.rgb, recorded.depth)
+            self._prepare(recorded.rgb, recorded.depth)
             self._put(recorded)
 
     def wait_decoded(self, timeout_s: float) -> bool:
@@ -350,6 +354,9 @@ class DeviceOrRecording(FrameSource):
         if name == "chosen":
             raise AttributeError(name)
         return getattr(self.chosen, name)
+
+    def set_preparer(self, preparer: FramePreparer | None) -> None:
+        self.chosen.set_preparer(preparer)
 
     def _open(self) -> None:
         self.chosen.open()

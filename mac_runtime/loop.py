@@ -178,7 +178,10 @@ class ControlLoop:
     # --- start-up -------------------------------------------------------------------------
     def open(self) -> None:
         """Open the source, check the pilot against it, open the controllers, then the
-        bridge (last: nothing reaches the motors before everything else is ready)."""
+        bridge (last: nothing reaches the motors before everything else is ready). A
+        source with a thread of its own preprocesses for the pilot there."""
+        if self.pilot is not None and self.pilot.preparer is not None:
+            self.source.set_preparer(self.pilot.preparer)
         self.source.open()
         if self.pilot is not None:
             check_compatible(self.pilot, self.source)

@@ -31,6 +31,7 @@ from mac_runtime.contract import (
     contract_from_session,
 )
 from mac_runtime.errors import UserError
+from mac_runtime.frame_prep import FramePreparer
 from mac_runtime.messages import RgbdFrame
 from mac_runtime.onnx_session import DEFAULT_PROVIDERS, create_session
 from mac_runtime.ringbuffer import FrameRing
@@ -50,6 +51,9 @@ class Pilot(ABC):
     resets_on_gap: bool = False
     #: Shown in the summary.
     name: str = "pilot"
+    #: Preprocessing a source may run on its own thread ahead of the tick
+    #: (`mac_runtime.frame_prep`); None: the pilot preprocesses in `push`.
+    preparer: FramePreparer | None = None
 
     @abstractmethod
     def reset(self) -> None:
@@ -151,6 +155,7 @@ class ContractPilot(Pilot):
         spec = contract.input
         self.requires_depth = spec.uses_depth
         self.frame_size = None if resize else (spec.height, spec.width)
+        self.preparer = FramePreparer(spec)
         outputs = contract.outputs
         self._steering_index = outputs.steering_index
         self._throttle_index = outputs.throttle_index
@@ -221,7 +226,12 @@ class OnnxPilot(ContractPilot):
             self.ring.push_again()
             return
         self._check_depth(frame)
-        self.ring.push(frame.rgb, frame.depth)
+        preparer = self.preparer  # None: switched off
+        planes = None if preparer is None else preparer.take(frame.rgb)
+        if planes is None:
+            self.ring.push(frame.rgb, frame.depth)
+        else:
+            self.ring.push_prepared(planes)
         self._last_frame = frame
 
     @property

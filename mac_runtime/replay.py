@@ -162,6 +162,7 @@ class ReplaySource(FrameSource):
                 self._decoding = position
             try:
                 decoded: Decoded | BaseException = self._decode(position % len(self._records))
+                self._prepare(*decoded)
             except Exception as error:  # raised on the loop thread, when it is served
                 decoded = error
             with self._condition:

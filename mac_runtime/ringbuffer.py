@@ -97,6 +97,13 @@ class FrameRing:
         preprocess_frame(rgb, depth, self.spec, out=primary)
         self._commit(primary, copy)
 
+    def push_prepared(self, planes: np.ndarray) -> None:
+        """Append a frame already preprocessed as `spec` says ((C, H, W) float32, from
+        `mac_runtime.frame_prep`): a copy instead of the preprocessing."""
+        primary, copy = self._targets[self._count % self._slots]
+        np.copyto(primary, planes)
+        self._commit(primary, copy)
+
     def push_again(self) -> None:
         """Append the last pushed frame once more (no new camera frame this tick), without
         preprocessing it again."""

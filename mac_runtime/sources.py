@@ -11,11 +11,14 @@ that frame is new is for the loop to decide from its `sequence`.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mac_runtime.clock import Clock
 from mac_runtime.messages import RgbdFrame
 from mac_runtime.plugins import SOURCES, class_for_url
+
+if TYPE_CHECKING:
+    from mac_runtime.frame_prep import FramePreparer
 
 
 class FrameSource(ABC):
@@ -28,6 +31,18 @@ class FrameSource(ABC):
         self.url = url
         self.clock = clock
         self._opened = False
+        self._preparer: FramePreparer | None = None
+
+    def set_preparer(self, preparer: FramePreparer | None) -> None:
+        """The pilot's preprocessing, for a source that decodes on its own thread to run
+        there as each frame arrives (`mac_runtime.frame_prep`); from the next frame on."""
+        self._preparer = preparer
+
+    def _prepare(self, rgb: Any, depth: Any) -> None:
+        """Subclasses call this on their own thread for every decoded frame."""
+        preparer = self._preparer
+        if preparer is not None:
+            preparer.prepare(rgb, depth)
 
     def open(self) -> None:
         """Start the source. Raises UserError with a one-line reason if it cannot."""

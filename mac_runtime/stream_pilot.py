@@ -205,7 +205,12 @@ class StreamPilot(ContractPilot):
             self.gap_resets += 1
             self.reset()
         self._check_depth(frame)
-        preprocess_frame(frame.rgb, frame.depth, self.contract.input, out=self._frame)
+        preparer = self.preparer  # None: switched off
+        planes = None if preparer is None else preparer.take(frame.rgb)
+        if planes is None:
+            preprocess_frame(frame.rgb, frame.depth, self.contract.input, out=self._frame)
+        else:
+            np.copyto(self._frame, planes)
         self._last_frame = frame
         self._last_sequence = frame.sequence
         if self.pad_with_first_frame and self._pushed == 0:

@@ -541,3 +541,22 @@ def test_mac_export_stream_refuses_same_padded_cnn3d(
     error = capsys.readouterr().err
     assert error.startswith("error: ") and error.count("\n") == 1 and "cnn3d_causal" in error
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("arch", list(ARCHS)[:1])
+def test_stream_pilot_takes_frames_prepared_ahead(arch: str, exported: dict) -> None:
+    """Frames preprocessed by a source's thread (`mac_runtime.frame_prep`) give the stream
+    pilot exactly the outputs its own preprocessing gives."""
+    entry = exported[arch]
+    frames = _random_frames(entry["contract"].input.seq_len + 4, seed=5)
+    prepared, alone = load_pilot(entry["stream"]), load_pilot(entry["stream"])
+    alone.preparer = None
+    outputs: dict[str, list] = {"prepared": [], "alone": []}
+    for frame in frames:
+        prepared.preparer.prepare(frame.rgb, frame.depth)
+        for name, pilot in (("prepared", prepared), ("alone", alone)):
+            pilot.push(frame)
+            if pilot.ready:
+                outputs[name].append(pilot.infer())
+    assert prepared.preparer.taken == len(frames)
+    assert outputs["prepared"] == outputs["alone"] and outputs["alone"]

@@ -1,0 +1,191 @@
+"""Preprocessing ahead of the tick (`mac_runtime.frame_prep`): a source's thread prepares
+each frame for the pilot; the pilot's input is bit for bit what its own push makes."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mac_runtime.bridge import NullBridge
+from mac_runtime.clock import VirtualClock
+from mac_runtime.contract import make_input_spec
+from mac_runtime.frame_prep import FramePreparer
+from mac_runtime.governor import SafetyLimits
+from mac_runtime.loop import ControlLoop, LoopConfig
+from mac_runtime.messages import RgbdFrame
+from mac_runtime.pilot import load_pilot
+from mac_runtime.preprocess import preprocess_frame
+from mac_runtime.replay import ReplaySource
+from mac_runtime.ringbuffer import FrameRing
+from mac_runtime.telemetry import MemoryTelemetry
+from tests.onnx_models import mean_channel_model
+from tests.runtime_fixtures import write_replay_tub
+
+RNG = np.random.default_rng(11)
+
+
+def random_frame(height: int = 12, width: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    rgb = RNG.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    depth = (RNG.random((height, width), dtype=np.float32) * 12.0 - 1.0).astype(np.float32)
+    return rgb, depth
+
+
+@pytest.mark.parametrize("layout", ["NTCHW", "NCTHW"])
+@pytest.mark.parametrize("size", [(12, 16), (24, 30)])  # the same size, and resized
+def test_prepared_planes_are_what_push_would_compute(layout: str, size: tuple[int, int]) -> None:
+    spec = make_input_spec(layout, 3, "rgbd", 12, 16, "frames", depth_clip_m=(0.2, 8.0))
+    preparer = FramePreparer(spec)
+    rgb, depth = random_frame(*size)
+    preparer.prepare(rgb, depth)
+    planes = preparer.take(rgb)
+    assert planes is not None and planes.dtype == np.float32
+    np.testing.assert_array_equal(planes, preprocess_frame(rgb, depth, spec))
+
+
+@pytest.mark.parametrize("layout", ["NTCHW", "NCTHW"])
+def test_a_ring_fed_prepared_frames_holds_the_same_windows(layout: str) -> None:
+    spec = make_input_spec(layout, 3, "rgbd", 12, 16, "frames")
+    direct, prepared = FrameRing(spec), FrameRing(spec)
+    preparer = FramePreparer(spec)
+    for _ in range(20):  # past several wraps of the mirrored ring
+        rgb, depth = random_frame()
+        direct.push(rgb, depth)
+        preparer.prepare(rgb, depth)
+        prepared.push_prepared(preparer.take(rgb))
+        if direct.full:
+            np.testing.assert_array_equal(direct.window(), prepared.window())
+
+
+def test_take_matches_the_very_array_and_drops_older_frames() -> None:
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    frames = [random_frame()[0] for _ in range(4)]
+    for rgb in frames:
+        preparer.prepare(rgb, None)
+    assert preparer.take(frames[0].copy()) is None  # equal pixels, another array
+    assert preparer.take(frames[2]) is not None
+    # The loop never goes back: frames before the one taken are gone, later ones stay.
+    assert preparer.take(frames[0]) is None and preparer.take(frames[1]) is None
+    assert preparer.take(frames[3]) is not None
+    assert preparer.take(frames[3]) is None  # taken once
+    assert preparer.taken == 2 and preparer.prepared == 4
+
+
+def test_capacity_bounds_what_is_kept() -> None:
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec, capacity=3)
+    frames = [random_frame()[0] for _ in range(10)]
+    for rgb in frames:
+        preparer.prepare(rgb, None)
+    assert len(preparer._prepared) == 3
+    assert [preparer.take(rgb) is not None for rgb in frames] == [False] * 7 + [True] * 3
+    with pytest.raises(ValueError, match="capacity"):
+        FramePreparer(spec, capacity=0)
+
+
+@pytest.mark.parametrize(
+    "rgb, depth",
+    [
+        (np.zeros((12, 16, 3), np.uint8), None),  # a depth model, a frame without depth
+        (np.zeros((12, 16), np.uint8), np.zeros((12, 16), np.float32)),  # no colour axis
+        (np.zeros((0, 16, 3), np.uint8), np.zeros((0, 16), np.float32)),  # empty
+        (np.zeros((12, 16, 3), object), np.zeros((12, 16), np.float32)),  # wrong type
+    ],
+)
+def test_a_frame_the_spec_cannot_take_is_left_to_the_pilot(rgb, depth) -> None:
+    """On the source's thread nothing raises: the pilot's own push reports the problem."""
+    spec = make_input_spec("NTCHW", 3, "rgbd", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.prepare(rgb, depth)
+    assert preparer.failed == 1 and preparer.take(rgb) is None
+
+
+def test_prepare_and_take_from_two_threads() -> None:
+    spec = make_input_spec("NCTHW", 3, "rgbd", 12, 16, "frames")
+    preparer = FramePreparer(spec, capacity=4)
+    frames = [random_frame() for _ in range(200)]
+    done = threading.Event()
+
+    def source() -> None:
+        for rgb, depth in frames:
+            preparer.prepare(rgb, depth)
+        done.set()
+
+    thread = threading.Thread(target=source)
+    thread.start()
+    checked = 0
+    while not done.is_set() or checked < 1:
+        for rgb, depth in frames[-4:] if done.is_set() else frames:
+            planes = preparer.take(rgb)
+            if planes is not None:
+                np.testing.assert_array_equal(planes, preprocess_frame(rgb, depth, spec))
+                checked += 1
+        if done.is_set():
+            break
+    thread.join()
+    assert checked >= 1
+
+
+def run_replay(model: Path, tub: Path, ticks: int, ahead: bool) -> tuple[list, FramePreparer]:
+    clock = VirtualClock()
+    pilot = load_pilot(model)
+    if not ahead:
+        pilot.preparer = None
+    source = ReplaySource(f"replay:{tub}?loop=true", clock)
+    telemetry = MemoryTelemetry()
+    loop = ControlLoop(
+        LoopConfig(),
+        pilot,
+        source,
+        NullBridge("null://", clock),
+        clock,
+        SafetyLimits(),
+        telemetry,
+        stopwatch=lambda: 0,  # statistics only; keep the records free of timing
+    )
+    original_take = source._take
+
+    def take_when_decoded(position: int):
+        source.wait_decoded(5.0)  # let the decoder (and the preparer) run ahead
+        return original_take(position)
+
+    source._take = take_when_decoded
+    try:
+        loop.run(ticks=ticks)
+    finally:
+        source.close()
+    outputs = [(r.tick, r.raw_steering, r.raw_throttle, r.command) for r in telemetry.records]
+    return outputs, pilot.preparer
+
+
+def test_the_loop_drives_the_same_with_frames_prepared_ahead(tmp_path: Path) -> None:
+    """A real ONNX pilot on a replay that decodes ahead on its thread: with the preparer the
+    frames arrive preprocessed, and every raw output and command is what the pilot's own
+    preprocessing gives."""
+    tub = write_replay_tub(tmp_path / "tub", frames=25, depth_m=3.0)
+    model = mean_channel_model(tmp_path / "mean.onnx", steering_time=0)
+    ahead, preparer = run_replay(model, tub, 60, ahead=True)
+    alone, _ = run_replay(model, tub, 60, ahead=False)
+    assert ahead == alone
+    assert any(raw is not None for _, raw, _, _ in ahead)
+    assert preparer.taken >= 50  # nearly every frame came prepared (first: decoded at open)
+
+
+def test_a_pilot_push_uses_a_prepared_frame_once(tmp_path: Path) -> None:
+    model = mean_channel_model(tmp_path / "mean.onnx")
+    pilot = load_pilot(model)
+    rgb, depth = random_frame()
+    pilot.preparer.prepare(rgb, depth)
+    pilot.push(RgbdFrame(0, 0, rgb, depth))
+    assert pilot.preparer.taken == 1
+    rgb2, depth2 = random_frame()
+    pilot.push(RgbdFrame(1, 1, rgb2, depth2))  # not prepared: preprocessed in push
+    assert pilot.preparer.taken == 1
+    pilot.push(RgbdFrame(2, 2, rgb2, depth2))
+    reference = FrameRing(pilot.contract.input)
+    for frame in ((rgb, depth), (rgb2, depth2), (rgb2, depth2)):
+        reference.push(*frame)
+    np.testing.assert_array_equal(pilot.ring.window(), reference.window())
