@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from experiments.comparison import comparison_table
 from experiments.figures import plot_lap_times, plot_training_curves
 from experiments.tables import (
     ABLATION_TRACK,
@@ -103,6 +104,10 @@ def write_report(experiment: Experiment) -> Path:
         f"## Table II: ablation on {ABLATION_TRACK}",
         "",
         table_two(experiment),
+        "",
+        "## The paper's findings, checked against this run",
+        "",
+        comparison_table(experiment),
         "",
         "## Across training runs",
         "",

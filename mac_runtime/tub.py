@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from mac_runtime.atomic import write_text_atomic
+from mac_runtime.image_header import oversize_problem
 from mac_runtime.tub_files import (
     DEFAULT_MAX_LEN,
     MAX_IMAGE_BYTES,
@@ -409,11 +410,15 @@ class TubReader:
             raise TubError(f"{self.path}: record {record.get('_index')}: {key} {problem}")
         target = self.path / "images" / name
         try:
-            return target, read_tub_file(target, MAX_IMAGE_BYTES)
+            data = read_tub_file(target, MAX_IMAGE_BYTES)
         except (FileNotFoundError, NotADirectoryError):
             raise TubError(f"{target}: missing {what}") from None
         except OSError as error:
             raise TubError(f"{target}: cannot read {what} ({error.strerror})") from None
+        oversize = oversize_problem(data)
+        if oversize is not None:
+            raise TubError(f"{target}: {what} {oversize}; not a camera frame")
+        return target, data
 
     def image(self, record: dict[str, Any], key: str = IMAGE_KEY) -> np.ndarray:
         """RGB uint8 H x W x 3."""

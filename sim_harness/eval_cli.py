@@ -10,7 +10,8 @@ simulated car, and the paper's metrics.
 
 `sim_harness.cli` (mac-sil) adds these subcommands through `add_parsers(subparsers)`.
 The exit status is 0 when the evaluation ran (whatever the pilot did: its failures are
-results), 2 on bad input.
+results), 1 when the pilot or the bridge raised during the run (the table, `--json` and
+`--plot` still hold what was measured up to there), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -278,12 +280,15 @@ def run_eval(args: argparse.Namespace) -> int:
     metrics = result.metrics
     print(_title(args, metrics))
     print(format_table(metrics))
-    if "error" in metrics.run:
-        print(f"run ended by an error: {metrics.run['error']}")
     if args.json:
         _write_json(args.json, metrics.to_dict())
     if args.plot:
         plot_run(metrics, result.world, args.plot, title=_title(args, metrics))
+    if "error" in metrics.run:
+        # Not a result of the pilot's driving: the pilot or the bridge raised. What was
+        # measured up to there is printed and written; the status says it broke.
+        print(f"error: the run ended by an error: {metrics.run['error']}", file=sys.stderr)
+        return 1
     return 0
 
 

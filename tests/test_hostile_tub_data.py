@@ -279,3 +279,42 @@ def test_an_unusable_manifest_is_one_error_line_from_each_cli(
     named = "already exists" if tool == "mac-sil" else "deleted_indexes"
     assert_one_error(run_tool(tool, *arguments), 2, named)
     assert tree(tmp_path) == before
+
+
+def _declaring_huge(path: Path, width: int = 20000, height: int = 20000) -> None:
+    """Rewrite an image file's header to declare `width` x `height` (a few hundred bytes
+    that OpenCV would decode into gigabytes)."""
+    data = bytearray(path.read_bytes())
+    if data.startswith(b"\x89PNG"):
+        data[16:24] = width.to_bytes(4, "big") + height.to_bytes(4, "big")
+    else:  # a baseline JPEG's start of frame: FF C0, length, precision, height, width
+        frame = data.index(b"\xff\xc0")
+        data[frame + 5 : frame + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("key", [IMAGE_KEY, "cam/depth_array"])
+def test_a_frame_declaring_a_huge_picture_is_refused_before_decoding(
+    tmp_path: Path, key: str
+) -> None:
+    tub = valid_tub(tmp_path / "tub")
+    reader = TubReader(tub)
+    record = next(iter(reader.records()))
+    _declaring_huge(tub / "images" / record[key])
+    read = reader.image if key == IMAGE_KEY else reader.depth
+    with pytest.raises(TubError, match="declares 20000 x 20000 pixels"):
+        read(record)
+    second = list(reader.records())[1]
+    assert reader.image(second).shape == (12, 16, 3)  # the others still read
+
+
+def test_mac_run_refuses_a_tub_whose_frame_declares_a_huge_picture(
+    tmp_path: Path, model: Path
+) -> None:
+    tub = valid_tub(tmp_path / "tub")
+    first = catalog_lines(tub)[0]
+    _declaring_huge(tub / "images" / first[IMAGE_KEY])
+    result = run_tool(
+        "mac-run", "--model", str(model), "--source", f"replay:{tub}", "--bridge", "null://"
+    )
+    assert_one_error(result, 2, "declares 20000 x 20000 pixels")

@@ -288,6 +288,48 @@ def test_eval_cli_writes_metrics_json_and_plot(tmp_path, capsys) -> None:
     assert lap_rows == ["1", f"{document['lap_times_s'][0]:.2f}"]
 
 
+def test_eval_cli_exits_1_when_the_run_breaks_and_keeps_what_it_measured(
+    tmp_path, capsys, monkeypatch
+) -> None:
+    """A bridge that raises mid-run is not a result of the pilot: exit 1 with one error
+    line, and the table and --json still hold the ticks before it."""
+    from sim_harness.bridge import SimBridge
+
+    original = SimBridge._send
+    sent = []
+
+    def failing_send(self, command: Command) -> None:
+        sent.append(command)
+        if len(sent) == 100:
+            raise OSError("the motor link went away")
+        original(self, command)
+
+    monkeypatch.setattr(SimBridge, "_send", failing_send)
+    out = tmp_path / "eval.json"
+    status = cli.main(
+        [
+            "eval",
+            "--expert",
+            "--track",
+            "generated",
+            "--laps",
+            "1",
+            "--bridge",
+            "sim://",
+            "--quiet",
+            "--json",
+            str(out),
+        ]
+    )
+    captured = capsys.readouterr()
+    assert status == 1
+    errors = [line for line in captured.err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "the motor link went away" in errors[0]
+    document = json.loads(out.read_text())
+    assert document["ended_by"] == "error" and document["sim_time_s"] >= 4.9  # 99 ticks
+    assert "laps completed" in captured.out
+
+
 def test_eval_cli_bad_model_is_one_line_error(tmp_path, capsys) -> None:
     status = cli.main(["eval", "--model", str(tmp_path / "missing.onnx"), "--track", "generated"])
     assert status == 2

@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mac_runtime.image_header import MAX_DECODED_PIXELS, declared_size
 from sim_harness.camera import CameraConfig
 from sim_harness.donkeysim.framing import flag, integer, number, text
 from sim_harness.donkeysim.mapping import UNITY_UNITS_PER_METRE
@@ -41,12 +42,9 @@ JPEG_QUALITY = 75  # Unity Texture2D.EncodeToJPG's default quality
 PNG_COMPRESSION = 1  # fast; depth PNGs are decoded on the same machine most of the time
 MAX_WIDTH, MAX_HEIGHT = 1280, 960
 MM_PER_M = 1000.0
-# What a client decodes at most: a hostile server's small PNG or JPEG can declare a huge
-# picture (a 1 MB PNG of 20000 x 20000 decodes into 1.2 GB), so the size in its header is
-# read first. Generous against what the Unity sim can be asked for.
-MAX_DECODED_PIXELS = 4096 * 4096
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-JPEG_SIGNATURE = b"\xff\xd8"
+# What a client decodes at most (`mac_runtime.image_header`): a hostile server's small PNG
+# or JPEG can declare a huge picture (a 1 MB PNG of 20000 x 20000 decodes into 1.2 GB), so
+# the size in its header is read first. Generous against what the Unity sim can be asked for.
 
 
 @dataclass(frozen=True)
@@ -174,30 +172,9 @@ def _bytes(field: Any, name: str) -> bytes:
         raise ValueError(f"{name} is not valid base64") from None
 
 
-def _declared_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR or a JPEG's start-of-frame; None when not found."""
-    if data.startswith(PNG_SIGNATURE) and len(data) >= 24 and data[12:16] == b"IHDR":
-        return struct.unpack(">II", data[16:24])
-    if not data.startswith(JPEG_SIGNATURE):
-        return None
-    position = 2
-    while position + 9 <= len(data):
-        if data[position] != 0xFF:
-            return None
-        marker = data[position + 1]
-        if marker == 0xFF:  # fill byte
-            position += 1
-            continue
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOF0-SOF15
-            height, width = struct.unpack(">HH", data[position + 5 : position + 9])
-            return width, height
-        position += 2 + struct.unpack(">H", data[position + 2 : position + 4])[0]
-    return None
-
-
 def _cv2_decode(data: bytes, flags: int, name: str) -> np.ndarray | None:
     """A PNG or JPEG through OpenCV once its declared size is known to be sane."""
-    size = _declared_size(data)
+    size = declared_size(data)
     if size is None:
         return None
     if size[0] * size[1] > MAX_DECODED_PIXELS:
