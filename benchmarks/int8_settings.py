@@ -4,8 +4,9 @@
         [--calibration-frames 300] [--runs 40]
 
 For each combination of: the dense head in fp32 or int8, weights per output channel or per
-tensor, activations uint8 or int8, MinMax or Percentile ranges, the model is quantized in
-QDQ form, calibrated on the tub's first frames through the runtime's own pilot
+tensor, weights in 8 bits or 7 (`reduce_range`), activations uint8 or int8, MinMax or
+Percentile ranges, the model is quantized in QDQ form, calibrated on the tub's first
+frames through the runtime's own pilot
 (`export.calibration`, as `mac-export --quantize int8` does), and checked on the held-out
 rest: max and mean |fp32 - int8| of steering and throttle, and the speedup (fp32 / int8
 median onnxruntime latency on one thread, timed alternately on a held-out window). The
@@ -57,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         f"on the first {frames}, {held_out} held-out windows; {read_int8_support().describe()}"
     )
     header = (
-        f"{'head':<5} {'weights':<12} {'activations':<11} {'ranges':<10} | {'steering max':>12} "
+        f"{'head':<5} {'weights':<12} {'bits':<4} {'activations':<11} {'ranges':<10} | "
+        f"{'steering max':>12} "
         f"{'mean':>7} | {'throttle max':>12} {'mean':>7} | {'speedup':>7}"
     )
     print(header + "\n" + "-" * len(header))
@@ -70,10 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         combinations = itertools.product(
             (True, False),
             (True, False),
+            (True, False),  # 7-bit weights (reduce_range): no saturation without VNNI
             (QuantType.QUInt8, QuantType.QInt8),
             (CalibrationMethod.MinMax, CalibrationMethod.Percentile),
         )
-        for head_fp32, per_channel, activations, ranges in combinations:
+        for head_fp32, per_channel, reduce_range, activations, ranges in combinations:
             reader = PilotCalibrationReader(fp32, playback, frames, progress=False)
             # the Percentile calibrator prints its progress on stdout
             with quiet_quantizer(), contextlib.redirect_stdout(io.StringIO()):
@@ -83,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                     reader,
                     quant_format=QuantFormat.QDQ,
                     per_channel=per_channel,
+                    reduce_range=reduce_range,
                     activation_type=activations,
                     weight_type=QuantType.QInt8,
                     calibrate_method=ranges,
@@ -94,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"{'fp32' if head_fp32 else 'int8':<5} "
                 f"{'per channel' if per_channel else 'per tensor':<12} "
+                f"{7 if reduce_range else 8:<4} "
                 f"{'uint8' if activations is QuantType.QUInt8 else 'int8':<11} {ranges.name:<10} "
                 f"| {parity.steering_max:>12.4f} {parity.steering_mean:>7.4f} "
                 f"| {parity.throttle_max:>12.4f} {parity.throttle_mean:>7.4f} "

@@ -13,7 +13,7 @@
 5. only then the file is moved into place (a temporary file beside it, renamed).
 
 The settings were chosen by measurement on the shipped pilot (docs/int8.md): weights int8
-per output channel, activations uint8 with MinMax ranges, and the dense head (the first
+in a 7-bit range (no saturation on x86 CPUs without VNNI) per output channel, activations uint8 with MinMax ranges, and the dense head (the first
 Gemm/MatMul and everything after it) left in fp32: quantizing the output layer clipped
 steering to the calibration's range and cost up to 0.14 of steering on held-out frames,
 while the convolutions carry almost all of the work.
@@ -63,9 +63,16 @@ DEFAULT_CALIBRATION_FRAMES = 300  # 15 s of driving at 20 Hz
 DEFAULT_INT8_ATOL = 0.05
 MAX_INT8_ATOL = 2.0  # the whole command range: beyond it the check checks nothing
 DENSE_OPS = ("Gemm", "MatMul")
+# 7-bit weights: x86 CPUs without VNNI (AVX2, AVX-512F) multiply uint8 activations by int8
+# weights in pairs summed into a saturating int16 (vpmaddubsw), which overflows with full
+# 8-bit weights and wrecks the outputs; one bit less fits the sum. An exported pilot runs on
+# whichever CPU the car has, so every export takes the safe range (onnxruntime's
+# `reduce_range`; the saturation is described in OpenVINO's "Saturation (overflow) issue"
+# note). docs/int8.md has the parity with and without it on such a CPU.
+REDUCE_RANGE = True
 SETTINGS: dict[str, Any] = {
     "format": "QDQ",
-    "weights": "int8, per output channel",
+    "weights": "int8 (7-bit range), per output channel",
     "activations": "uint8",
     "calibration": "MinMax",
     "fp32_nodes": "the dense head (first Gemm/MatMul on)",
@@ -154,6 +161,7 @@ def static_int8(fp32: str | Path, output: str | Path, reader: CalibrationDataRea
                     reader,
                     quant_format=QuantFormat.QDQ,
                     per_channel=True,
+                    reduce_range=REDUCE_RANGE,
                     activation_type=QuantType.QUInt8,
                     weight_type=QuantType.QInt8,
                     calibrate_method=CalibrationMethod.MinMax,

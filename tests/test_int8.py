@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import pytest
-from onnx import TensorProto, helper
+from onnx import TensorProto, helper, numpy_helper
 
 from export.calibration import PilotCalibrationReader, TubPlayback, parity_on_held_out
 from export.cli import main as export_main
@@ -121,6 +121,7 @@ def test_shipped_pilot_quantized_carries_its_precision_and_provenance(
             assert producers[node.input[1]].op_type == "DequantizeLinear"  # int8 weights
         if node.op_type == "Gemm":
             assert node.input[1] in {init.name for init in graph.initializer}  # fp32 weights
+    assert_seven_bit_weights(path)
     # The car loads it like any pilot and says what it is.
     pilot = load_pilot(path)
     assert pilot.describe()["precision"] == "int8"
@@ -138,6 +139,18 @@ def test_quantized_shipped_pilot_laps_mini_monaco(int8_pilot: Path) -> None:
     metrics = result.metrics
     assert metrics.laps_completed == 10 and metrics.ended_by == "laps"
     assert metrics.deviations == 0
+
+
+def assert_seven_bit_weights(path: Path) -> None:
+    """Weights in the 7-bit range (export.quantize.REDUCE_RANGE), so that no x86 CPU
+    without VNNI saturates the 16-bit sums of its int8 kernels."""
+    graph = onnx.load(str(path)).graph
+    weights = [
+        numpy_helper.to_array(init)
+        for init in graph.initializer
+        if init.data_type == onnx.TensorProto.INT8 and int(np.prod(init.dims)) > 16
+    ]
+    assert weights and max(int(np.abs(w.astype(np.int16)).max()) for w in weights) <= 64
 
 
 def test_the_shipped_int8_pilot_is_the_twin_of_the_shipped_pilot() -> None:
@@ -158,6 +171,7 @@ def test_the_shipped_int8_pilot_is_the_twin_of_the_shipped_pilot() -> None:
         <= calibration["atol"]
     )
     assert load_pilot(SHIPPED_INT8).describe()["precision"] == "int8"
+    assert_seven_bit_weights(SHIPPED_INT8)
 
 
 def test_parity_above_atol_fails_and_writes_nothing(

@@ -200,7 +200,10 @@ def test_replay_without_loop_stops_at_the_end_of_the_tub(tmp_path: Path, assets)
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout == ""
-    assert json.loads((tmp_path / "s.json").read_text())["ticks"] == 5
+    summary = json.loads((tmp_path / "s.json").read_text())
+    # Five records, one per tick; a tick the machine was too busy to run is skipped and its
+    # record with it (the replay follows the clock), never replayed late.
+    assert summary["ticks"] + summary["skipped_ticks"] == 5, summary
 
 
 # --- start-up errors -----------------------------------------------------------------------
