@@ -306,21 +306,8 @@ def test_eval_cli_exits_1_when_the_run_breaks_and_keeps_what_it_measured(
 
     monkeypatch.setattr(SimBridge, "_send", failing_send)
     out = tmp_path / "eval.json"
-    status = cli.main(
-        [
-            "eval",
-            "--expert",
-            "--track",
-            "generated",
-            "--laps",
-            "1",
-            "--bridge",
-            "sim://",
-            "--quiet",
-            "--json",
-            str(out),
-        ]
-    )
+    arguments = "eval --expert --track generated --laps 1 --bridge sim:// --quiet --json"
+    status = cli.main([*arguments.split(), str(out)])
     captured = capsys.readouterr()
     assert status == 1
     errors = [line for line in captured.err.splitlines() if line.startswith("error: ")]
