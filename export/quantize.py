@@ -13,8 +13,9 @@
 5. only then the file is moved into place (a temporary file beside it, renamed).
 
 The settings were chosen by measurement on the shipped pilot (docs/int8.md): weights int8
-in a 7-bit range (no saturation on x86 CPUs without VNNI) per output channel, activations uint8 with MinMax ranges, and the dense head (the first
-Gemm/MatMul and everything after it) left in fp32: quantizing the output layer clipped
+in a 7-bit range (no saturation on x86 CPUs without VNNI) per output channel, activations
+uint8 with MinMax ranges, and the dense head (the first Gemm/MatMul and everything after
+it) left in fp32: quantizing the output layer clipped
 steering to the calibration's range and cost up to 0.14 of steering on held-out frames,
 while the convolutions carry almost all of the work.
 """
