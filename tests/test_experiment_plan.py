@@ -39,4 +39,3 @@ def test_the_standard_profile_starts_the_plus_one_layer_network_first(tmp_path: 
     first = sorted(ready, key=lambda step: -costs[step.name])[: len(profile.recordings) * 2]
     assert all(step.name.endswith("_96x128") for step in first)
     assert all(step.cost > 0 for step in steps)
-
