@@ -273,7 +273,6 @@ class PacedSource(FrameSource):
                     self._finished = True
                     self._condition.notify_all()
                 return
-            freeze(recorded.rgb, recorded.depth)
             self._prepare(recorded.rgb, recorded.depth)
             self._put(recorded)
 

@@ -73,11 +73,5 @@ class FramePreparer:
                 older, entry = self._prepared.popitem(last=False)
                 if older == key:
                     break
-        if entry[0] is not rgb:
-            return None
-        self.taken += 1
+        self.taken += 1  # the same array: its id cannot be reused while it is kept
         return entry[1]
-
-    def clear(self) -> None:
-        with self._lock:
-            self._prepared.clear()

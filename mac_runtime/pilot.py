@@ -162,6 +162,12 @@ class ContractPilot(Pilot):
         self._steering_range = outputs.steering_range
         self._throttle_range = outputs.throttle_range
 
+    def _prepared_planes(self, frame: RgbdFrame) -> np.ndarray | None:
+        """The frame as a source's thread preprocessed it (`mac_runtime.frame_prep`), or
+        None: then push preprocesses it."""
+        preparer = self.preparer  # None: switched off
+        return None if preparer is None else preparer.take(frame.rgb)
+
     def _check_depth(self, frame: RgbdFrame) -> None:
         if self.requires_depth and frame.depth is None:
             raise ValueError(f"model {self.source} needs depth but frame {frame.sequence} has none")
@@ -226,8 +232,7 @@ class OnnxPilot(ContractPilot):
             self.ring.push_again()
             return
         self._check_depth(frame)
-        preparer = self.preparer  # None: switched off
-        planes = None if preparer is None else preparer.take(frame.rgb)
+        planes = self._prepared_planes(frame)
         if planes is None:
             self.ring.push(frame.rgb, frame.depth)
         else:

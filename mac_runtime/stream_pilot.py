@@ -205,8 +205,7 @@ class StreamPilot(ContractPilot):
             self.gap_resets += 1
             self.reset()
         self._check_depth(frame)
-        preparer = self.preparer  # None: switched off
-        planes = None if preparer is None else preparer.take(frame.rgb)
+        planes = self._prepared_planes(frame)
         if planes is None:
             preprocess_frame(frame.rgb, frame.depth, self.contract.input, out=self._frame)
         else:

@@ -32,7 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from mac_runtime.image_header import MAX_DECODED_PIXELS, declared_size
+from mac_runtime.image_header import declared_size, oversize_problem
 from sim_harness.camera import CameraConfig
 from sim_harness.donkeysim.framing import flag, integer, number, text
 from sim_harness.donkeysim.mapping import UNITY_UNITS_PER_METRE
@@ -174,11 +174,11 @@ def _bytes(field: Any, name: str) -> bytes:
 
 def _cv2_decode(data: bytes, flags: int, name: str) -> np.ndarray | None:
     """A PNG or JPEG through OpenCV once its declared size is known to be sane."""
-    size = declared_size(data)
-    if size is None:
+    if declared_size(data) is None:
         return None
-    if size[0] * size[1] > MAX_DECODED_PIXELS:
-        raise ValueError(f"{name} declares {size[0]} x {size[1]} pixels, more than we decode")
+    oversize = oversize_problem(data)
+    if oversize is not None:
+        raise ValueError(f"{name} {oversize}")
     try:
         return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     except cv2.error:
