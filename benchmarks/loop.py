@@ -8,8 +8,9 @@ Per architecture (untrained weights from `mac-export --arch NAME --untrained`, R
 120x160; `NAME:T` for another window length):
 
 - lockstep: `--ticks` ticks on a virtual clock, replay source (looping, decoding and
-  preprocessing ahead on its own thread as in mac-run; then once more preloaded, the pilot
-  preprocessing on the loop thread), null
+  preprocessing ahead on its own thread as in mac-run, the preparer's worker writing the
+  next frame into the pilot's ring: `in place` is the share of pushes that found it there;
+  then once more preloaded, the pilot preprocessing on the loop thread), null
   bridge, no telemetry: loop overhead per tick (everything outside the pilot's inference)
   p50/p99/max against the 0.3 ms goal, and inference time for scale; the same run again
   timed in the thread's CPU time (`cpu p99`: what the tick's work costs when other
@@ -166,6 +167,7 @@ def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
         "overhead_ms": summary.overhead_ms.to_dict(),
         "infer_ms": summary.infer_ms.to_dict(),
         "prepared_ahead": round(preparer.taken / max(summary.inferences, 1), 3),
+        "in_place": round(preparer.in_place / max(summary.inferences, 1), 3),
     }
     loop.source.close()
     in_cpu_time = make_loop(
@@ -369,12 +371,14 @@ def main() -> int:
 
     print(
         f"\nlockstep, {args.ticks} ticks per architecture (virtual clock, replay decoding and "
-        "preprocessing ahead as in mac-run, null bridge; 'preload p99': frames preloaded, "
-        "preprocessed on the loop thread)"
+        "preprocessing ahead as in mac-run, 'in place': pushes that found their frame "
+        "already in the ring, null bridge; 'preload p99': frames preloaded, preprocessed "
+        "on the loop thread)"
     )
     print(
         f"{'arch':<12} {'infer p50':>9} {'overhead p50':>12} {'p99':>7} {'max':>7} "
-        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'ahead':>5} {'preload p99':>11} "
+        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'ahead':>5} {'in place':>8} "
+        f"{'preload p99':>11} "
         f"{'+tub p99':>8} {'kept B/tick':>11} {'transient kB':>12} {'RSS MB':>7} "
         f"{'1st cmd s':>9}"
     )
@@ -386,7 +390,8 @@ def main() -> int:
             f"{overhead['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
             f"{entry['overhead_cpu_ms']['p99']:>7.4f} "
             f"{entry['overhead_cpu_ms']['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
-            f"{entry['prepared_ahead']:>5.2f} {entry['overhead_preloaded_ms']['p99']:>11.4f} "
+            f"{entry['prepared_ahead']:>5.2f} {entry['in_place']:>8.2f} "
+            f"{entry['overhead_preloaded_ms']['p99']:>11.4f} "
             f"{entry['overhead_with_telemetry_ms']['p99']:>8.3f} "
             f"{entry['retained_bytes_per_tick']:>11.1f} "
             f"{entry['transient_bytes_per_tick']['max'] / 1024:>12.1f} "

@@ -4,7 +4,9 @@ A finished step leaves a marker `steps/<step>.json` (what it made, how long it t
 written after its outputs are in place. A rerun skips every step with a marker, so an
 interrupted run (Ctrl-C, a crash, a reboot) resumes where it stopped. The profile is saved
 as `profile.json`; a rerun into the same folder with other settings is refused rather than
-mixing results, except `seeds`, which may grow: the finished training runs are kept.
+mixing results, except `seeds`, which may grow (the finished training runs are kept), and
+`threads`, which only says how the steps not yet finished run (each marker records the
+threads its step ran with, and the report lists them).
 
 The steps not yet finished go to an executor: `SequentialExecutor` runs them here in plan
 order (the default, needs nothing more); `experiments.ray_executor.RayExecutor` runs them
@@ -34,8 +36,10 @@ from mac_runtime.errors import UserError
 from training.architectures import build_model
 
 MARKER_FORMAT = 1
-# Settings a rerun may change without mixing results: more seeds add training runs.
-GROWABLE = frozenset({"seeds"})
+# Settings a rerun may change without mixing results: more seeds add training runs; the
+# thread count changes how fast the steps still to run go (and their networks' last bits,
+# as another machine would), not what they compute.
+RESUMABLE_CHANGES = frozenset({"seeds", "threads"})
 
 Started = Callable[[Step], None]
 Finished = Callable[[Step, dict[str, Any], float], None]
@@ -71,6 +75,7 @@ class StepRecord:
     seconds: float
     skipped: bool  # finished by an earlier run
     summary: dict[str, Any] = field(default_factory=dict)
+    cpus: int = 1  # the threads it ran with
 
 
 def default_command(profile: Profile, out: str | Path) -> str:
@@ -136,7 +141,9 @@ class Experiment:
             if not isinstance(saved, dict):
                 raise UserError(f"{saved_path}: not a profile; remove it")
             changed = sorted(
-                key for key in document if key not in GROWABLE and saved.get(key) != document[key]
+                key
+                for key in document
+                if key not in RESUMABLE_CHANGES and saved.get(key) != document[key]
             )
             if changed:
                 raise UserError(
@@ -182,13 +189,19 @@ class Experiment:
                 pending.append(step)
             else:
                 self.records.append(
-                    StepRecord(step.name, float(marker["seconds"]), True, marker["summary"])
+                    StepRecord(
+                        step.name,
+                        float(marker["seconds"]),
+                        True,
+                        marker["summary"],
+                        int(marker.get("cpus", 1)),
+                    )
                 )
         bar = StepProgress(self.profile.name, len(steps), len(steps) - len(pending), self.progress)
 
         def finished(step: Step, summary: dict[str, Any], seconds: float) -> None:
             self._write_marker(step, summary, seconds)
-            self.records.append(StepRecord(step.name, seconds, False, summary))
+            self.records.append(StepRecord(step.name, seconds, False, summary, step.cpus))
             bar.finished(step.name)
 
         context = StepContext(self.profile, self.out.resolve(), self.progress)

@@ -92,13 +92,15 @@ class Recipe:
         return tubs
 
 
-HELDOUT_TEST = ("heldout:0", "heldout:1", "heldout:2", "heldout:3")
+HELDOUT_TEST = tuple(f"heldout:{seed}" for seed in range(8))  # even: street; odd: open
 RECIPE = Recipe(
     tracks=(
         TrackData("mini_monaco", 1600),
         TrackData("switchback", 1000),
         TrackData("sweeper", 1000),
         TrackData("kart", 1000),
+        TrackData("hillclimb", 1000),
+        TrackData("paddock", 1000),
         *(TrackData(f"generated:{seed}", 300) for seed in (1, 2, 3, 4)),
     ),
     selection=("heldout:100", "heldout:101", "generated:90"),
@@ -108,6 +110,8 @@ RECIPE = Recipe(
         ("switchback", 10),
         ("sweeper", 10),
         ("kart", 10),
+        ("hillclimb", 10),
+        ("paddock", 10),
         ("generated:0", 10),
     ),
 )

@@ -18,6 +18,7 @@ from experiments.tables import (
     paper_estimate,
     paper_table,
     seeds_table,
+    step_kind,
     table_one,
     table_two,
     timing_table,
@@ -46,13 +47,34 @@ def _settings_lines(experiment: Experiment) -> list[str]:
         f"- Training: every model on the tubs of every track; up to {profile.epochs} epochs, "
         f"early stopping after {profile.patience} without improvement, batch "
         f"{profile.batch_size}, seed{'s' if profile.seeds > 1 else ''} {seeds}, "
-        f"{profile.threads} thread{'s' if profile.threads > 1 else ''}.",
+        f"{_threads_text(experiment)}.",
         f"- Evaluation: {profile.eval_laps} laps per model per track (expert: "
         f"{profile.expert_laps}), lockstep, {profile.bridge} bridge (serial protocol bytes "
         "through the firmware emulator), then one 0.3 m lateral push for the response time.",
         f"- Steps run by: {experiment.executor.name}. Every row of the tables is also in "
         "[summary.json](summary.json).",
     ]
+
+
+def _plural_threads(count: int) -> str:
+    return f"{count} thread{'s' if count > 1 else ''}"
+
+
+def _threads_text(experiment: Experiment) -> str:
+    """The threads training and export ran with: one count, or (a run resumed with another
+    `--threads`) the common one and the steps that differ."""
+    counts = {
+        record.step: record.cpus
+        for record in experiment.records
+        if step_kind(record.step) in ("train", "export")
+    }
+    if not counts:
+        return _plural_threads(experiment.profile.threads)
+    common = max(set(counts.values()), key=list(counts.values()).count)
+    others = [
+        f"{step} {_plural_threads(count)}" for step, count in counts.items() if count != common
+    ]
+    return _plural_threads(common) + (f" ({', '.join(others)})" if others else "")
 
 
 def _figure_lines(experiment: Experiment, curves: bool) -> list[str]:

@@ -296,6 +296,8 @@ def train_run(context: StepContext, arch: str, seed: int) -> dict[str, Any]:
             seed=seed,
             threads=profile.threads,
             progress=context.progress,
+            # An interrupted step resumes after its last finished epoch, not from scratch.
+            resume_file=checkpoint.with_suffix(".resume.pt"),
         )
     )
     return {

@@ -180,11 +180,11 @@ def seeds_table(experiment: Experiment) -> str:
 
 
 def timing_table(experiment: Experiment) -> str:
-    lines = ["| Step | Seconds | This run |", "|---|---|---|"]
+    lines = ["| Step | Seconds | Threads | This run |", "|---|---|---|---|"]
     totals: dict[str, float] = {}
     for record in experiment.records:
         lines.append(
-            f"| {record.step} | {record.seconds:.1f} | "
+            f"| {record.step} | {record.seconds:.1f} | {record.cpus} | "
             f"{'skipped (finished earlier)' if record.skipped else 'ran'} |"
         )
         kind = step_kind(record.step)

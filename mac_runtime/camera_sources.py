@@ -64,6 +64,7 @@ class LiveSource(FrameSource):
     """A device read on a background thread; subclasses open it and grab one frame."""
 
     reconnect_interval_s = RECONNECT_INTERVAL_S
+    prepares_ahead = True
 
     def __init__(self, url: str, clock: Clock) -> None:
         super().__init__(url, clock)
@@ -191,6 +192,9 @@ class Recorded:
 
 class PacedSource(FrameSource):
     """A recording decoded ahead on a thread and released on the injected clock."""
+
+    prepares_ahead = True
+    serves_newest = False
 
     def __init__(self, url: str, clock: Clock, rate_hz: float | None = None) -> None:
         super().__init__(url, clock)

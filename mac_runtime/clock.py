@@ -48,6 +48,9 @@ class VirtualClock:
     def sleep_until(self, deadline_ns: int) -> None:
         if deadline_ns > self._now_ns:
             self._now_ns = deadline_ns
+            # A real sleep lets the other threads (a source's decoder, the frame preparer,
+            # the tub writer) run while the loop waits; so does this one, taking no time.
+            time.sleep(0)
 
     def advance(self, duration_ns: int) -> None:
         if duration_ns < 0:

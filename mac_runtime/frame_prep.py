@@ -16,6 +16,17 @@ with another frame's planes), or None, and then preprocesses the frame itself as
 Both paths run the same function with the same spec, so the pilot's input is bit for bit
 the same either way (tests/test_frame_prep.py). At most `capacity` prepared frames are
 kept; the oldest go first.
+
+In place: copying the planes into the window pilot's ring (300 kB for 120 x 160 RGB-D, into
+memory the inference has just pushed out of the caches) was then the largest cost left on
+the tick. Once an inference has returned, the ring units the next push will write are
+read by nobody, so the pilot lends them to the preparer (`lend`), and the preparer's own
+worker thread copies the frame the next push will most likely take into them: the newest
+prepared frame for a camera, which the loop always takes, the next one in order for a
+replay (`attach(serves_newest=False)`). The push first takes the buffers back (`reclaim`,
+waiting for a copy in progress, so the two threads never write the same memory); when
+they hold its very frame the push only advances the ring, otherwise it copies or
+preprocesses as before.
 """
 
 from __future__ import annotations
@@ -30,6 +41,9 @@ from mac_runtime.preprocess import preprocess_frame
 
 # More than a camera or the replay decoder keeps ahead of the loop (8 frames).
 DEFAULT_CAPACITY = 16
+# The worker thread ends after this long with nothing to do (the run ended); the next lend
+# starts it again. At 20 Hz a lend comes every 50 ms.
+WORKER_IDLE_S = 1.0
 
 
 class FramePreparer:
@@ -41,11 +55,30 @@ class FramePreparer:
         self.spec = spec
         self.capacity = capacity
         self._lock = threading.Lock()
+        self._condition = threading.Condition(self._lock)
         # id(rgb) -> (rgb, planes); the array is kept so that its id is not reused.
         self._prepared: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.prepared = 0  # frames prepared (statistics)
         self.taken = 0  # pushes that found their frame prepared
+        self.in_place = 0  # of those, pushes that found it already in the pilot's buffers
         self.failed = 0  # frames the spec cannot take (the pilot's push says why)
+        # In place (all under `_condition`): a source with a thread prepares for us; the
+        # buffers lent until the next push; the frame they hold (the array, so its id
+        # stays unique), None while empty or being written; whether the worker writes now.
+        self.attached = False
+        self.serves_newest = True
+        self._lent: tuple[np.ndarray, ...] | None = None
+        self._holding: np.ndarray | None = None
+        self._writing = False
+        self._worker: threading.Thread | None = None
+
+    def attach(self, serves_newest: bool = True) -> None:
+        """A source's thread will prepare frames: buffers lent from now on are filled.
+        `serves_newest`: the source hands the loop its newest frame (a camera); False: its
+        frames in order (a replay)."""
+        with self._condition:
+            self.attached = True
+            self.serves_newest = serves_newest
 
     def prepare(self, rgb: np.ndarray, depth: np.ndarray | None) -> None:
         """On the source's thread: preprocess one decoded frame for the pilot. A frame the
@@ -56,22 +89,115 @@ class FramePreparer:
         except Exception:  # noqa: BLE001 - never on the source's thread: push raises it again
             self.failed += 1
             return
-        with self._lock:
+        with self._condition:
             self._prepared[id(rgb)] = (rgb, planes)
             while len(self._prepared) > self.capacity:
                 self._prepared.popitem(last=False)
             self.prepared += 1
+            if self._lent is not None:
+                self._condition.notify_all()
 
     def take(self, rgb: np.ndarray) -> np.ndarray | None:
         """On the loop thread: the planes prepared from `rgb` itself, or None. Frames
         prepared before it are dropped: the loop never goes back to an older frame."""
-        key = id(rgb)
         with self._lock:
-            if key not in self._prepared:
-                return None
-            while True:
-                older, entry = self._prepared.popitem(last=False)
-                if older == key:
-                    break
+            entry = self._pop_through(rgb)
+        if entry is None:
+            return None
         self.taken += 1  # the same array: its id cannot be reused while it is kept
         return entry[1]
+
+    def _pop_through(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """`rgb`'s entry and every older one out of the prepared frames (lock held)."""
+        key = id(rgb)
+        if key not in self._prepared:
+            return None
+        while True:
+            older, entry = self._prepared.popitem(last=False)
+            if older == key:
+                return entry
+
+    # --- in place ------------------------------------------------------------------------
+    def lend(self, buffers: tuple[np.ndarray, ...]) -> None:
+        """On the loop thread, once nothing reads `buffers` until the next push: the worker
+        writes a prepared frame's planes into the first and copies them into the others (a
+        mirrored ring's second copy). Ignored unless a source is attached."""
+        with self._condition:
+            if not self.attached:
+                return
+            while self._writing:  # still filling buffers lent before
+                self._condition.wait()
+            self._lent = buffers
+            self._holding = None
+            if self._worker is None:
+                self._worker = threading.Thread(
+                    target=self._fill, name="frame preparer", daemon=True
+                )
+                self._worker.start()
+            self._condition.notify_all()
+
+    def reclaim(self, rgb: np.ndarray | None) -> bool:
+        """On the loop thread, before the pilot writes the lent buffers again (a push, a
+        reset): take them back, waiting for a copy in progress. True when they hold the
+        planes of `rgb` itself, which then counts as taken (as `take` would)."""
+        with self._condition:
+            if self._lent is None:
+                return False
+            while self._writing:
+                self._condition.wait()
+            hit = rgb is not None and self._holding is rgb
+            self._lent = None
+            self._holding = None
+            if hit:
+                self._pop_through(rgb)
+                self.taken += 1
+                self.in_place += 1
+            return hit
+
+    def wait_filled(self, timeout_s: float) -> bool:
+        """Wait until the lent buffers hold a frame (tests, benchmarks); False on timeout or
+        when nothing is lent."""
+        with self._condition:
+            return (
+                self._condition.wait_for(
+                    lambda: self._lent is None or (self._holding is not None and not self._writing),
+                    timeout_s,
+                )
+                and self._lent is not None
+            )
+
+    def _candidate(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The prepared frame the next push most likely takes (lock held)."""
+        if not self._prepared:
+            return None
+        if self.serves_newest:
+            return next(reversed(self._prepared.values()))
+        return next(iter(self._prepared.values()))
+
+    def _fill(self) -> None:
+        """The worker: whenever buffers are lent and the frame for them changes, copy it in."""
+        while True:
+            with self._condition:
+                while True:
+                    entry = self._candidate() if self._lent is not None else None
+                    if entry is not None and entry[0] is not self._holding:
+                        break
+                    if not self._condition.wait(WORKER_IDLE_S):
+                        # Idle (the run ended, or the camera stalled): end; the next lend
+                        # starts a worker again.
+                        self._worker = None
+                        return
+                buffers = self._lent
+                assert buffers is not None
+                self._holding = None
+                self._writing = True
+            try:
+                np.copyto(buffers[0], entry[1])
+                for mirror in buffers[1:]:
+                    np.copyto(mirror, buffers[0])
+            finally:
+                with self._condition:
+                    self._writing = False
+                    if self._lent is buffers:
+                        self._holding = entry[0]
+                    self._condition.notify_all()

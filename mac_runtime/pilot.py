@@ -224,19 +224,26 @@ class OnnxPilot(ContractPilot):
 
     # --- Pilot --------------------------------------------------------------------------
     def reset(self) -> None:
+        if self.preparer is not None:
+            self.preparer.reclaim(None)
         self.ring.reset()
         self._last_frame = None
 
     def push(self, frame: RgbdFrame) -> None:
+        preparer = self.preparer
+        in_place = preparer is not None and preparer.reclaim(frame.rgb)
         if frame is self._last_frame:
             self.ring.push_again()
             return
         self._check_depth(frame)
-        planes = self._prepared_planes(frame)
-        if planes is None:
-            self.ring.push(frame.rgb, frame.depth)
+        if in_place:
+            self.ring.push_written()  # the preparer's worker wrote it there
         else:
-            self.ring.push_prepared(planes)
+            planes = self._prepared_planes(frame)
+            if planes is None:
+                self.ring.push(frame.rgb, frame.depth)
+            else:
+                self.ring.push_prepared(planes)
         self._last_frame = frame
 
     @property
@@ -247,7 +254,13 @@ class OnnxPilot(ContractPilot):
         if not self.ring.full:
             raise RuntimeError("infer() before the window is full")
         feed = self._feeds[self.ring.window_slot()]
-        return self._controls(self.session.run(self._output_names, feed)[0])
+        controls = self.session.run(self._output_names, feed)[0]
+        if self.preparer is not None:
+            # Nothing reads the ring until the next push: its next frame may be written now.
+            buffers = self.ring.next_buffers()
+            if buffers is not None:
+                self.preparer.lend(buffers)
+        return self._controls(controls)
 
     def inference_feeds(self) -> dict[str, np.ndarray]:
         """Copies of the inputs the next `infer()` hands the network, so that calibration

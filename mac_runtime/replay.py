@@ -45,6 +45,8 @@ Decoded = tuple[np.ndarray, "np.ndarray | None"]
 
 
 class ReplaySource(FrameSource):
+    serves_newest = False  # every position's record, in order
+
     def __init__(self, url: str, clock: Clock) -> None:
         super().__init__(url, clock)
         body, options = parse_options(url, {"rate": float, "loop": bool, "preload": bool})
@@ -59,6 +61,7 @@ class ReplaySource(FrameSource):
             )
         self.loop = options.get("loop", False)
         self.preload = options.get("preload", False)
+        self.prepares_ahead = not self.preload  # the decoder thread prepares each record
         self.period_ns = round(1e9 / self.rate_hz)
         self.has_depth = False
         self.exhausted = False

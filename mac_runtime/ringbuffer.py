@@ -104,6 +104,21 @@ class FrameRing:
         np.copyto(primary, planes)
         self._commit(primary, copy)
 
+    def next_buffers(self) -> tuple[np.ndarray, ...] | None:
+        """The units the next push writes ((C, H, W) views: the newest time-step, then its
+        mirror copy if it has one), for the pilot to lend while the ring is not read
+        (`mac_runtime.frame_prep`); None where they overlap the last frame (T = 1 with
+        several channels), which `push_again` must still read."""
+        slot = self._count % self._slots
+        if self._overlaps_previous[slot]:
+            return None
+        primary, copy = self._targets[slot]
+        return (primary,) if copy is None else (primary, copy)
+
+    def push_written(self) -> None:
+        """Append the frame already written into `next_buffers()` (and its mirror)."""
+        self._advance()
+
     def push_again(self) -> None:
         """Append the last pushed frame once more (no new camera frame this tick), without
         preprocessing it again."""
@@ -121,6 +136,9 @@ class FrameRing:
     def _commit(self, primary: np.ndarray, copy: np.ndarray | None) -> None:
         if copy is not None:
             np.copyto(copy, primary)
+        self._advance()
+
+    def _advance(self) -> None:
         self._count += 1
         if self._count == 1 and self.pad_with_first_frame:
             # DonkeyCar pads its frame deque with copies of the first frame.

@@ -26,6 +26,11 @@ class FrameSource(ABC):
 
     #: True when frames carry a depth image.
     has_depth: bool = False
+    #: True for a source that decodes on its own thread and prepares there (`_prepare`).
+    prepares_ahead: bool = False
+    #: True when `latest()` gives the newest frame (a camera); False when it serves its
+    #: frames in order (recordings), so the frame after the last one served comes next.
+    serves_newest: bool = True
 
     def __init__(self, url: str, clock: Clock) -> None:
         self.url = url
@@ -37,6 +42,8 @@ class FrameSource(ABC):
         """The pilot's preprocessing, for a source that decodes on its own thread to run
         there as each frame arrives (`mac_runtime.frame_prep`); from the next frame on."""
         self._preparer = preparer
+        if preparer is not None and self.prepares_ahead:
+            preparer.attach(serves_newest=self.serves_newest)
 
     def _prepare(self, rgb: Any, depth: Any) -> None:
         """Subclasses call this on their own thread for every decoded frame."""

@@ -23,7 +23,7 @@ import numpy as np
 from mac_runtime.errors import UserError
 
 FORMAT_VERSION = 1
-SHIPPED_TRACKS = ("mini_monaco", "switchback", "sweeper", "kart")
+SHIPPED_TRACKS = ("mini_monaco", "switchback", "sweeper", "kart", "hillclimb", "paddock")
 DEFAULT_WALL_HEIGHT_M = 0.3
 DEFAULT_CONE_RADIUS_M = 0.08
 DEFAULT_CONE_HEIGHT_M = 0.22

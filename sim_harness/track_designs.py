@@ -11,6 +11,12 @@ with `write_track_document`:
 - `sweeper`: open ground, 1.4 m road, cones along the outside of every bend: long straights
   (up to 20 m) and 5-8 m radius sweeps, left and right, where the expert reaches its 3 m/s
   top speed (115 m, about 38 s a lap).
+- `hillclimb`: open ground, 1.4 m road: a back straight, then five alternating hairpins
+  (1.25-1.4 m) zig-zag down, legs 2.5-2.8 m apart across the grass, cones outside the
+  bends and scattered beyond the road (70 m; about 31 s a lap).
+- `paddock`: open ground, clockwise: two switchbacks (opposite 1.25-1.3 m hairpins joined
+  by 2.1-2.4 m), an esse and wide corners, cones as hillclimb (70 m; about 30 s). Its turn
+  sequence was drawn like kart's, from its own random stream.
 - `kart`: walled, tight: 1.0-1.4 m bends, four hairpins and two esses on a 41 m lap, no
   straight longer than 2.2 m (about 23 s a lap). Its turn sequence was drawn at random
   (corners, hairpins and esses as in `sim_harness.heldout`) and kept for being the most
@@ -222,10 +228,106 @@ def kart_document() -> dict[str, Any]:
     )
 
 
+# --- hillclimb and paddock: hairpins on open ground ---------------------------------------
+# Without walls a hairpin is marked only by the road's edges and the cones outside it, and
+# the next leg of a zig-zag lies across the grass in plain view: a different picture from
+# the walled hairpins of switchback and kart.
+OPEN_HAIRPIN_CONES = 20  # scattered on the grass beyond the road, besides those on the bends
+
+# hillclimb: the bottom straight heading +x, two wide lefts up the right-hand side onto the
+# top straight heading -x, then five alternating hairpins zig-zag down, legs 2.5-2.8 m apart
+# centre to centre (1.1-1.4 m of grass between the road edges).
+_HILLCLIMB: list[Piece] = [
+    ("straight", "a", 0.0),
+    ("arc", 2.5, 90.0),
+    ("straight", "b", 0.0),
+    ("arc", 2.5, 90.0),
+    ("straight", 9.0, 0.0),
+    ("arc", 1.25, 180.0),
+    ("straight", 5.0, 0.0),
+    ("arc", 1.3, -180.0),
+    ("straight", 5.0, 0.0),
+    ("arc", 1.25, 180.0),
+    ("straight", 3.0, 0.0),
+    ("arc", 1.4, -180.0),
+    ("straight", 3.0, 0.0),
+    ("arc", 1.3, 180.0),
+]
+
+# paddock: a clockwise loop whose turn sequence was drawn as `sim_harness.heldout` draws
+# (with its own random stream, not a held-out seed) and kept for its two switchbacks (pairs
+# of opposite hairpins joined by 2.1-2.4 m) on open ground.
+_PADDOCK: list[Piece] = [
+    ("straight", "a", 0.0),
+    ("straight", 3.37, 0.0),
+    ("arc", 3.2, -90.0),
+    ("straight", "b", 0.0),
+    ("arc", 1.3, -180.0),
+    ("straight", 2.38, 0.0),
+    ("arc", 1.3, 180.0),
+    ("straight", 3.38, 0.0),
+    ("arc", 1.53, -90.0),
+    ("straight", 3.59, 0.0),
+    ("arc", 2.18, -45.0),
+    ("straight", 1.26, 0.0),
+    ("arc", 2.18, -45.0),
+    ("straight", 4.28, 0.0),
+    ("arc", 1.25, 180.0),
+    ("straight", 2.13, 0.0),
+    ("arc", 1.25, -180.0),
+    ("straight", 3.34, 0.0),
+    ("arc", 3.15, -90.0),
+]
+
+
+def _open_document(
+    name: str, description: str, pieces: Sequence[Piece], cone_seed: int
+) -> dict[str, Any]:
+    """Open ground (1.4 m road): cones outside every bend and scattered on the grass."""
+    from sim_harness.heldout import scattered_cones  # it builds on this module
+
+    solved = solve_closure(pieces)
+    centre = closed_centre_line(pieces)
+    road = Track(name=name, centre_line=centre, width_m=OPEN_WIDTH_M)
+    cones = np.vstack(
+        [
+            bend_cones(road, SWEEPER_CONE_GAP_M, SWEEPER_CONE_SPACING_M),
+            scattered_cones(road, np.random.default_rng(cone_seed), OPEN_HAIRPIN_CONES),
+        ]
+    )
+    document = road.to_document()
+    document["description"] = description
+    document["cones"] = np.round(cones, 4).tolist()
+    document["start_s_m"] = round(straight_midpoint_s(solved), 3)
+    return document
+
+
+def hillclimb_document() -> dict[str, Any]:
+    return _open_document(
+        "hillclimb",
+        "open-ground hill climb: a back straight, then five alternating hairpins zig-zag "
+        "down, cones on the grass",
+        _HILLCLIMB,
+        cone_seed=1,
+    )
+
+
+def paddock_document() -> dict[str, Any]:
+    return _open_document(
+        "paddock",
+        "open-ground paddock circuit: two switchbacks of opposite hairpins, an esse and "
+        "wide corners, clockwise, cones on the grass",
+        _PADDOCK,
+        cone_seed=2,
+    )
+
+
 SHIPPED_DESIGNS: dict[str, Callable[[], dict[str, Any]]] = {
     "switchback": switchback_document,
     "sweeper": sweeper_document,
     "kart": kart_document,
+    "hillclimb": hillclimb_document,
+    "paddock": paddock_document,
 }
 
 

@@ -219,9 +219,13 @@ def test_more_seeds_add_training_runs_and_the_report_gives_their_spread(tmp_path
     profile = replace(TINY, archs=("cnn3d",))
     out = tmp_path / "results"
     run_experiment(profile, str(out), progress=False)
-    grown = run_experiment(replace(profile, seeds=2), str(out), progress=False)
+    # The rerun also changes the threads: only the new steps run with two.
+    grown = run_experiment(replace(profile, seeds=2, threads=2), str(out), progress=False)
     ran = {record.step for record in grown.records if not record.skipped}
     assert ran == {"train:cnn3d-seed1", "export:cnn3d-seed1", "eval:cnn3d-seed1@mini_monaco"}
+    threads = {record.step: record.cpus for record in grown.records}
+    assert threads["train:cnn3d"] == 1 and threads["train:cnn3d-seed1"] == 2
+    assert json.loads((out / "steps" / "train@cnn3d-seed1.json").read_text())["cpus"] == 2
     summary = json.loads((out / "summary.json").read_text())
     rows = [row for row in summary["results"] if row["model"] == "cnn3d"]
     assert [row["seed"] for row in rows] == [0, 1]
@@ -229,6 +233,8 @@ def test_more_seeds_add_training_runs_and_the_report_gives_their_spread(tmp_path
     assert json.loads((out / "profile.json").read_text())["seeds"] == 2
     report = (out / "report.md").read_text()
     assert "Runs completing every lap" in report and "| 3D CNN default | mini_monaco |" in report
+    assert "1 thread (train:cnn3d-seed1 2 threads, export:cnn3d-seed1 2 threads)" in report
+    assert "| train:cnn3d-seed1 | " in report and " | 2 | ran |" in report
     # Other settings than the seeds are still refused.
     with pytest.raises(UserError, match="other settings"):
         run_experiment(replace(profile, seeds=2, epochs=2), str(out), progress=False)

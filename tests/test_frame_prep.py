@@ -4,6 +4,7 @@ each frame for the pilot; the pilot's input is bit for bit what its own push mak
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import pytest
 from mac_runtime.bridge import NullBridge
 from mac_runtime.clock import VirtualClock
 from mac_runtime.contract import make_input_spec
+from mac_runtime import frame_prep
 from mac_runtime.frame_prep import FramePreparer
 from mac_runtime.governor import SafetyLimits
 from mac_runtime.loop import ControlLoop, LoopConfig
@@ -150,6 +152,8 @@ def run_replay(model: Path, tub: Path, ticks: int, ahead: bool) -> tuple[list, F
 
     def take_when_decoded(position: int):
         source.wait_decoded(5.0)  # let the decoder (and the preparer) run ahead
+        if pilot.preparer is not None:
+            pilot.preparer.wait_filled(5.0)  # and the next frame reach the ring in place
         return original_take(position)
 
     source._take = take_when_decoded
@@ -172,6 +176,7 @@ def test_the_loop_drives_the_same_with_frames_prepared_ahead(tmp_path: Path) -> 
     assert ahead == alone
     assert any(raw is not None for _, raw, _, _ in ahead)
     assert preparer.taken >= 50  # nearly every frame came prepared (first: decoded at open)
+    assert preparer.in_place >= 45  # and written into the ring ahead of its push
 
 
 def test_a_pilot_push_uses_a_prepared_frame_once(tmp_path: Path) -> None:
@@ -189,3 +194,137 @@ def test_a_pilot_push_uses_a_prepared_frame_once(tmp_path: Path) -> None:
     for frame in ((rgb, depth), (rgb2, depth2), (rgb2, depth2)):
         reference.push(*frame)
     np.testing.assert_array_equal(pilot.ring.window(), reference.window())
+
+
+# --- in place: the preparer's worker writes the next frame into the pilot's ring ----------
+
+
+def lend_and_fill(preparer: FramePreparer, ring: FrameRing) -> bool:
+    buffers = ring.next_buffers()
+    assert buffers is not None
+    preparer.lend(buffers)
+    return preparer.wait_filled(5.0)
+
+
+@pytest.mark.parametrize("layout", ["NTCHW", "NCTHW"])
+def test_frames_written_in_place_give_the_same_windows(layout: str) -> None:
+    """A replay's order: the frame after the last one taken goes into the ring's next units
+    (and their mirror), and the push only advances the ring; every window is bit for bit
+    the one the pilot's own preprocessing gives."""
+    spec = make_input_spec(layout, 3, "rgbd", 12, 16, "frames")
+    direct, in_place = FrameRing(spec), FrameRing(spec)
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=False)
+    frames = [random_frame() for _ in range(20)]  # past several wraps of the mirrored ring
+    for rgb, depth in frames[:4]:
+        preparer.prepare(rgb, depth)
+    for index, (rgb, depth) in enumerate(frames):
+        if index + 4 < len(frames):
+            preparer.prepare(*frames[index + 4])  # the decoder keeps 4 ahead
+        direct.push(rgb, depth)
+        if index == 0:
+            in_place.push_prepared(preparer.take(rgb))
+        else:
+            assert preparer.reclaim(rgb)
+            in_place.push_written()
+        if direct.full:
+            np.testing.assert_array_equal(direct.window(), in_place.window())
+        if index + 1 < len(frames):
+            assert lend_and_fill(preparer, in_place)
+    assert preparer.in_place == len(frames) - 1 and preparer.taken == len(frames)
+
+
+def test_a_camera_gets_its_newest_frame_written_and_an_older_one_copied() -> None:
+    spec = make_input_spec("NCTHW", 3, "rgbd", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    older, newer = random_frame(), random_frame()
+    ring.push(*random_frame())
+    preparer.prepare(*older)
+    preparer.prepare(*newer)
+    assert lend_and_fill(preparer, ring)
+    # The loop took the older frame after all: not the one written, so the push copies it.
+    assert not preparer.reclaim(older[0])
+    ring.push_prepared(preparer.take(older[0]))
+    np.testing.assert_array_equal(ring._targets[1][0], preprocess_frame(*older, spec))
+    assert preparer.in_place == 0 and preparer.taken == 1
+    # A newer frame that arrives while the buffers are lent replaces the one written.
+    preparer.prepare(*random_frame())
+    newest = random_frame()
+    assert lend_and_fill(preparer, ring)
+    preparer.prepare(*newest)
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and preparer._holding is not newest[0]:
+        time.sleep(0.001)
+    assert preparer.reclaim(newest[0]) and preparer.in_place == 1
+
+
+def test_nothing_is_lent_without_a_source_thread_or_where_the_last_frame_is_still_read() -> None:
+    spec = make_input_spec("NCTHW", 3, "rgbd", 12, 16, "frames")
+    preparer = FramePreparer(spec)  # never attached: a source without a thread of its own
+    ring = FrameRing(spec)
+    preparer.prepare(*random_frame())
+    preparer.lend(ring.next_buffers())
+    assert not preparer.wait_filled(0.05) and preparer._worker is None
+    # T = 1 with four channels: the next units overlap the last frame's, which a reused
+    # frame (push_again) copies from, so they are never lent.
+    single = FrameRing(make_input_spec("NCTHW", 1, "rgbd", 12, 16, "frames"))
+    single.push(*random_frame())
+    assert single.next_buffers() is None
+
+
+def test_reclaim_waits_for_a_copy_in_progress_and_a_reset_takes_the_buffers_back() -> None:
+    spec = make_input_spec("NTCHW", 3, "rgbd", 120, 160, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=False)
+    ring = FrameRing(spec)
+    rgb, depth = random_frame(120, 160)
+    preparer.prepare(rgb, depth)
+    copies = []
+    original_copyto = np.copyto
+
+    def slow_copyto(destination, source):  # the worker is mid-copy when reclaim comes
+        time.sleep(0.05)
+        original_copyto(destination, source)
+        copies.append(threading.current_thread().name)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(np, "copyto", slow_copyto)
+        preparer.lend(ring.next_buffers())
+        time.sleep(0.01)
+        assert preparer.reclaim(rgb)  # waited for the copy, which completed
+    assert copies == ["frame preparer"]
+    ring.push_written()
+    np.testing.assert_array_equal(ring._targets[0][0], preprocess_frame(rgb, depth, spec))
+    # A reset while lent: the worker writes nothing after reclaim(None).
+    preparer.prepare(*random_frame(120, 160))
+    preparer.lend(ring.next_buffers())
+    assert preparer.wait_filled(5.0)
+    assert not preparer.reclaim(None)
+    before = ring._storage.copy()
+    preparer.prepare(*random_frame(120, 160))
+    time.sleep(0.05)
+    np.testing.assert_array_equal(ring._storage, before)
+
+
+def test_the_worker_ends_once_idle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After a run the last lent buffers are never taken back: the worker must not live on
+    (it holds the pilot's ring); the next lend starts it again."""
+    monkeypatch.setattr(frame_prep, "WORKER_IDLE_S", 0.05)
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    rgb, _ = random_frame()
+    preparer.prepare(rgb, None)
+    preparer.lend(ring.next_buffers())
+    assert preparer.wait_filled(5.0)
+    worker = preparer._worker
+    worker.join(timeout=5.0)
+    assert not worker.is_alive() and preparer._worker is None
+    assert preparer.reclaim(rgb)  # what it wrote before ending is still good
+    rgb2, _ = random_frame()
+    preparer.prepare(rgb2, None)
+    preparer.lend(ring.next_buffers())
+    assert preparer.wait_filled(5.0) and preparer.reclaim(rgb2)

@@ -22,7 +22,7 @@ from sim_harness.track import SHIPPED_TRACKS, Track, TrackError
 from sim_harness.track_designs import SHIPPED_DESIGNS, ClosureError, solve_closure
 from sim_harness.track_loader import load_track
 
-NEW_TRACKS = ("switchback", "sweeper", "kart")
+NEW_TRACKS = ("switchback", "sweeper", "kart", "hillclimb", "paddock")
 
 
 def turned_degrees(track: Track, window_m: float) -> float:
@@ -50,7 +50,7 @@ def test_shipped_file_is_its_documented_design(name: str) -> None:
 
 
 def test_the_new_tracks_have_their_character() -> None:
-    switchback, sweeper, kart = (load_track(name) for name in NEW_TRACKS)
+    switchback, sweeper, kart, hillclimb, paddock = (load_track(name) for name in NEW_TRACKS)
     # switchback: three hairpins (180 degrees within 4 m), walls both sides
     assert len(switchback.walls) == 2 and turned_degrees(switchback, 4.0) > 170
     # sweeper: long and fast: no bend tighter than 4.5 m, cones, no walls
@@ -59,6 +59,15 @@ def test_the_new_tracks_have_their_character() -> None:
     # kart: short and tight: most of the lap is in bends
     bends = np.abs(kart.curvature[:-1]) > 0.5
     assert kart.length_m < 50 and np.mean(bends) > 0.5 and len(kart.walls) == 2
+    # hillclimb and paddock: hairpins on open ground (180 degrees within 4.5 m), no walls,
+    # cones; hillclimb's five hairpins alternate, so it turns both ways by 180 degrees
+    for track in (hillclimb, paddock):
+        assert not track.walls and len(track.cones) > 20 and turned_degrees(track, 4.5) > 170
+        assert track.width_m == 1.4
+    hairpin = np.abs(hillclimb.curvature[:-1]) > 1 / 1.5
+    assert np.any(hillclimb.curvature[:-1][hairpin] > 0) and np.any(
+        hillclimb.curvature[:-1][hairpin] < 0
+    )
 
 
 @pytest.mark.parametrize("name", NEW_TRACKS)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ from training.architectures import arch_info, build_model, model_kwargs
 from training.checkpoint import contract_draft, save_checkpoint
 from training.curves import EpochRecord, write_curves_csv, write_curves_png
 from training.dataset import FrameIndex, FrameStore, WindowDataset, keep_batch, scan_tubs
+from training.resume import FitState, load_fit_state, save_fit_state
 from training.split import Split, temporal_split
 from training.train_config import (
     DEFAULT_LEARNING_RATE,
@@ -170,20 +172,37 @@ def fit(
     val_loader: DataLoader,
     device: torch.device,
     config: TrainConfig,
+    resume_key: dict[str, Any] | None = None,
 ) -> FitOutcome:
     """The epoch loop: train, validate, keep the best epoch's weights, stop early. Leaves
-    `model` holding the best weights, in eval mode."""
+    `model` holding the best weights, in eval mode. With `config.resume_file`, the state
+    after every epoch is saved there and a saved state with the same `resume_key` is
+    continued (`training.resume`)."""
     loss_function = nn.MSELoss()
-    initial = evaluate(model, val_loader, device)
-    history = [EpochRecord(0, math.nan, initial, 0.0, 0.0)]
-    # As Keras's EarlyStopping/ModelCheckpoint: the best of the trained epochs (the first
-    # always counts as an improvement); epoch 0 is only the reference point.
-    best_val, best_epoch, best_state = math.inf, 0, _copy_state(model)
-    waited, stopped_early = 0, False
+    resume_file = None if config.resume_file is None else Path(config.resume_file)
+    shuffle = getattr(train_loader, "generator", None)
+    state = None
+    if resume_file is not None:
+        state, problem = load_fit_state(resume_file, resume_key or {}, model, optimiser, shuffle)
+        if problem is not None:
+            print(f"warning: {problem}", file=sys.stderr)
+    if state is None:
+        initial = evaluate(model, val_loader, device)
+        # As Keras's EarlyStopping/ModelCheckpoint: the best of the trained epochs (the
+        # first always counts as an improvement); epoch 0 is only the reference point.
+        state = FitState(0, [EpochRecord(0, math.nan, initial, 0.0, 0.0)])
+        state.best_state = _copy_state(model)
+    history = state.history
+    best_val, best_epoch, best_state = state.best_val, state.best_epoch, state.best_state
+    waited, stopped_early = state.waited, False
+    if waited >= config.patience and state.epoch:  # it had stopped early already
+        stopped_early = state.epoch < config.epochs
     epochs_bar = tqdm(
-        range(1, config.epochs + 1),
+        range(state.epoch + 1, config.epochs + 1) if not stopped_early else range(0),
         desc=f"{config.arch}",
         unit="epoch",
+        initial=state.epoch,
+        total=config.epochs,
         disable=not config.progress,
     )
     for epoch in epochs_bar:
@@ -221,6 +240,15 @@ def fit(
         else:
             waited += 1
         epochs_bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", best=best_epoch)
+        if resume_file is not None:
+            save_fit_state(
+                resume_file,
+                resume_key or {},
+                FitState(epoch, history, best_val, best_epoch, best_state, waited),
+                model,
+                optimiser,
+                shuffle,
+            )
         if waited >= config.patience:
             stopped_early = epoch < config.epochs
             break
@@ -395,7 +423,22 @@ def train(config: TrainConfig) -> TrainResult:
         model = build_model(config.arch, **kwargs).to(device)
         optimiser = make_optimiser(optimiser_name, model.parameters(), learning_rate)
         train_loader, val_loader = make_loaders(data, config)
-        outcome = fit(model, optimiser, train_loader, val_loader, device, config)
+        resume_key = {
+            "arch": config.arch,
+            "kwargs": json.loads(json.dumps(kwargs)),
+            "data": [str(Path(tub).resolve()) for tub in data.index.tub_paths],
+            "train_sequences": len(data.train_starts),
+            "val_sequences": len(data.val_starts),
+            "seed": config.seed,
+            "optimiser": optimiser_name,
+            "learning_rate": learning_rate,
+            "batch_size": config.batch_size,
+            "epochs": config.epochs,
+            "patience": config.patience,
+            "min_delta": config.min_delta,
+            "threads": threads,
+        }
+        outcome = fit(model, optimiser, train_loader, val_loader, device, config, resume_key)
 
     training_info = training_metadata(
         config,
@@ -422,6 +465,8 @@ def train(config: TrainConfig) -> TrainResult:
             ),
         }
     )
+    if config.resume_file is not None:
+        Path(config.resume_file).unlink(missing_ok=True)  # the checkpoint holds it all now
     return TrainResult(
         checkpoint=out,
         plot=plot,

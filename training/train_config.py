@@ -53,6 +53,9 @@ class TrainConfig:
     cache_bytes: int | None = None  # None: training.dataset.default_cache_bytes()
     device: str = "cpu"
     progress: bool = True
+    # The training state after every epoch (training.resume); a training with the same
+    # settings continues from it. Removed once the checkpoint is written.
+    resume_file: str | Path | None = None
 
 
 def default_threads() -> int:
