@@ -62,6 +62,7 @@ class FramePreparer:
         self.taken = 0  # pushes that found their frame prepared
         self.in_place = 0  # of those, pushes that found it already in the pilot's buffers
         self.failed = 0  # frames the spec cannot take (the pilot's push says why)
+        self.fill_errors = 0  # copies into lent buffers that raised (none counts as held)
         # In place (all under `_condition`): a source with a thread prepares for us; the
         # buffers lent until the next push; the frame they hold (the array, so its id
         # stays unique), None while empty or being written; whether the worker writes now.
@@ -79,6 +80,18 @@ class FramePreparer:
         with self._condition:
             self.attached = True
             self.serves_newest = serves_newest
+
+    def detach(self) -> None:
+        """The source stopped (closed, or another took its place): nothing is lent or
+        prepared any more until a source attaches again."""
+        with self._condition:
+            while self._writing:
+                self._condition.wait()
+            self.attached = False
+            self._lent = None
+            self._holding = None
+            self._prepared.clear()
+            self._condition.notify_all()
 
     def prepare(self, rgb: np.ndarray, depth: np.ndarray | None) -> None:
         """On the source's thread: preprocess one decoded frame for the pilot. A frame the
@@ -174,30 +187,46 @@ class FramePreparer:
             return next(reversed(self._prepared.values()))
         return next(iter(self._prepared.values()))
 
+    def _work(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]] | None:
+        """What the worker should copy now: (lent buffers, prepared entry), or None (lock
+        held)."""
+        if self._lent is None:
+            return None
+        entry = self._candidate()
+        if entry is None or entry[0] is self._holding:
+            return None
+        return self._lent, entry
+
     def _fill(self) -> None:
         """The worker: whenever buffers are lent and the frame for them changes, copy it in."""
         while True:
             with self._condition:
-                while True:
-                    entry = self._candidate() if self._lent is not None else None
-                    if entry is not None and entry[0] is not self._holding:
-                        break
-                    if not self._condition.wait(WORKER_IDLE_S):
+                work = self._work()
+                while work is None:
+                    woken = self._condition.wait(WORKER_IDLE_S)
+                    work = self._work()
+                    if work is None and not woken:
                         # Idle (the run ended, or the camera stalled): end; the next lend
                         # starts a worker again.
                         self._worker = None
                         return
-                buffers = self._lent
-                assert buffers is not None
+                buffers, entry = work
                 self._holding = None
                 self._writing = True
             try:
                 np.copyto(buffers[0], entry[1])
                 for mirror in buffers[1:]:
                     np.copyto(mirror, buffers[0])
-            finally:
-                with self._condition:
-                    self._writing = False
-                    if self._lent is buffers:
-                        self._holding = entry[0]
-                    self._condition.notify_all()
+                copied = True
+            except Exception:  # noqa: BLE001 - a failed copy only loses the shortcut
+                copied = False
+            with self._condition:
+                self._writing = False
+                if copied and self._lent is buffers:
+                    self._holding = entry[0]
+                if not copied:  # half written: not held; the push copies as before
+                    self.fill_errors += 1
+                    self._worker = None
+                self._condition.notify_all()
+            if not copied:
+                return

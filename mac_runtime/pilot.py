@@ -221,6 +221,9 @@ class OnnxPilot(ContractPilot):
         self._feeds = [{contract.input.name: view} for view in self.ring.views]
         self._output_names = [contract.outputs.tensor]
         self._last_frame: RgbdFrame | None = None
+        # The window was inferred on and the units the next push writes (which include its
+        # oldest time-step) lent to the preparer: it must not be read again until a push.
+        self._consumed = False
 
     # --- Pilot --------------------------------------------------------------------------
     def reset(self) -> None:
@@ -228,10 +231,12 @@ class OnnxPilot(ContractPilot):
             self.preparer.reclaim(None)
         self.ring.reset()
         self._last_frame = None
+        self._consumed = False
 
     def push(self, frame: RgbdFrame) -> None:
         preparer = self.preparer
         in_place = preparer is not None and preparer.reclaim(frame.rgb)
+        self._consumed = False
         if frame is self._last_frame:
             self.ring.push_again()
             return
@@ -250,23 +255,32 @@ class OnnxPilot(ContractPilot):
     def ready(self) -> bool:
         return self.ring.full
 
-    def infer(self) -> tuple[float, float]:
+    def _check_readable(self, what: str) -> None:
         if not self.ring.full:
-            raise RuntimeError("infer() before the window is full")
+            raise RuntimeError(f"{what} before the window is full")
+        if self._consumed:
+            raise RuntimeError(
+                f"{what} again without a push: the window's oldest frame is being replaced "
+                "by the next one; push a frame first"
+            )
+
+    def infer(self) -> tuple[float, float]:
+        self._check_readable("infer()")
         feed = self._feeds[self.ring.window_slot()]
         controls = self.session.run(self._output_names, feed)[0]
         if self.preparer is not None:
-            # Nothing reads the ring until the next push: its next frame may be written now.
+            # The loop reads the window once per push: the units the next push writes
+            # (among them this window's oldest time-step) may be written from now on.
             buffers = self.ring.next_buffers()
             if buffers is not None:
                 self.preparer.lend(buffers)
+                self._consumed = True
         return self._controls(controls)
 
     def inference_feeds(self) -> dict[str, np.ndarray]:
         """Copies of the inputs the next `infer()` hands the network, so that calibration
         and parity checks (mac-export --quantize) see exactly what the loop feeds it."""
-        if not self.ring.full:
-            raise RuntimeError("inference_feeds() before the window is full")
+        self._check_readable("inference_feeds()")
         feed = self._feeds[self.ring.window_slot()]
         return {name: np.array(value) for name, value in feed.items()}
 

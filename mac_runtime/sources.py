@@ -41,7 +41,9 @@ class FrameSource(ABC):
     def set_preparer(self, preparer: FramePreparer | None) -> None:
         """The pilot's preprocessing, for a source that decodes on its own thread to run
         there as each frame arrives (`mac_runtime.frame_prep`); from the next frame on."""
-        self._preparer = preparer
+        previous, self._preparer = self._preparer, preparer
+        if previous is not None and previous is not preparer:
+            previous.detach()
         if preparer is not None and self.prepares_ahead:
             preparer.attach(serves_newest=self.serves_newest)
 
@@ -66,6 +68,8 @@ class FrameSource(ABC):
         if self._opened:
             self._opened = False
             self._close()
+            if self._preparer is not None:
+                self._preparer.detach()  # nothing more will be prepared for it
 
     @property
     @abstractmethod

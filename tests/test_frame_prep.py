@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mac_runtime import frame_prep
 from mac_runtime.bridge import NullBridge
 from mac_runtime.clock import VirtualClock
 from mac_runtime.contract import make_input_spec
-from mac_runtime import frame_prep
 from mac_runtime.frame_prep import FramePreparer
 from mac_runtime.governor import SafetyLimits
 from mac_runtime.loop import ControlLoop, LoopConfig
@@ -328,3 +328,64 @@ def test_the_worker_ends_once_idle(monkeypatch: pytest.MonkeyPatch) -> None:
     preparer.prepare(rgb2, None)
     preparer.lend(ring.next_buffers())
     assert preparer.wait_filled(5.0) and preparer.reclaim(rgb2)
+
+
+def test_a_copy_that_fails_is_not_taken_for_the_frame() -> None:
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    rgb, _ = random_frame()
+    preparer.prepare(rgb, None)
+    original_copyto = np.copyto
+
+    def half_then_fail(destination, source):
+        destination[0] = source[0]  # part of the frame written, then an error
+        raise MemoryError("simulated")
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(np, "copyto", half_then_fail)
+        preparer.lend(ring.next_buffers())
+        deadline = time.monotonic() + 5.0
+        while preparer.fill_errors == 0 and time.monotonic() < deadline:
+            time.sleep(0.001)
+    assert preparer.fill_errors == 1
+    assert not preparer.reclaim(rgb)  # the push copies the frame itself
+    assert original_copyto is np.copyto
+    # The next lend starts a worker again.
+    rgb2, _ = random_frame()
+    preparer.prepare(rgb2, None)
+    preparer.lend(ring.next_buffers())
+    assert preparer.wait_filled(5.0) and preparer.reclaim(rgb2)
+
+
+def test_a_closed_source_detaches_its_preparer(tmp_path: Path) -> None:
+    tub = write_replay_tub(tmp_path / "tub", frames=6, depth_m=3.0)
+    spec = make_input_spec("NCTHW", 3, "rgbd", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    source = ReplaySource(f"replay:{tub}?loop=true", VirtualClock())
+    source.set_preparer(preparer)
+    assert preparer.attached and not preparer.serves_newest
+    source.open()
+    assert source.wait_decoded(5.0)
+    source.close()
+    assert not preparer.attached and preparer.take(np.zeros(1)) is None
+    ring = FrameRing(spec)
+    preparer.lend(ring.next_buffers())  # ignored: no source prepares any more
+    assert not preparer.wait_filled(0.05)
+
+
+def test_the_window_is_not_read_twice_once_its_units_are_lent(tmp_path: Path) -> None:
+    model = mean_channel_model(tmp_path / "mean.onnx")
+    pilot = load_pilot(model)
+    pilot.preparer.attach(serves_newest=True)
+    for sequence in range(3):
+        pilot.push(RgbdFrame(sequence, sequence, *random_frame()))
+    pilot.infer()
+    with pytest.raises(RuntimeError, match="without a push"):
+        pilot.infer()
+    with pytest.raises(RuntimeError, match="without a push"):
+        pilot.inference_feeds()
+    pilot.push(RgbdFrame(3, 3, *random_frame()))
+    pilot.infer()  # readable again
+    pilot.reset()

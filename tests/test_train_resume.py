@@ -115,3 +115,48 @@ def test_a_state_for_another_network_shape_is_set_aside(
     result = train(config(tub, tmp_path / "c.pt", resume, epochs=1))
     assert "written for other settings" in capsys.readouterr().err
     assert len(result.history) == 2
+
+
+def test_a_hostile_state_with_the_right_key_is_checked_before_anything_is_restored(
+    tub: Path, tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The key is easy to copy: a file that has it but wrong fields (epochs out of range,
+    a history of the wrong length, tensors of the wrong shape, a bad generator state, a
+    tensor in the key) must not crash the training or skip it."""
+    whole = train(config(tub, tmp_path / "whole.pt", None, epochs=2))
+    resume = tmp_path / "h.resume.pt"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 1)
+        with pytest.raises(Interrupted):
+            train(config(tub, tmp_path / "x.pt", resume, epochs=2))
+    good = torch.load(resume, weights_only=True)
+
+    def damaged(change) -> dict:
+        document = {**good, "model": dict(good["model"]), "best_state": dict(good["best_state"])}
+        change(document)
+        return document
+
+    first = next(iter(good["model"]))
+    changes = {
+        "epoch 99": lambda d: d.update(epoch=99),
+        "epoch -3": lambda d: d.update(epoch=-3),
+        "short history": lambda d: d.update(history=[]),
+        "wrong shape": lambda d: d["model"].update({first: torch.zeros(3)}),
+        "no best weights": lambda d: d.update(best_state={}),
+        "infinite best": lambda d: d.update(best_val=float("-inf")),
+        "bad generator": lambda d: d.update(torch_rng=torch.zeros(3, dtype=torch.uint8)),
+        "no generator": lambda d: d.pop("shuffle"),
+        "tensor in key": lambda d: d.update(key={**d["key"], "arch": torch.zeros(2)}),
+        "moments of another shape": lambda d: d.update(
+            optimiser={
+                **d["optimiser"],
+                "state": {0: {"step": torch.tensor(1.0), "exp_avg": torch.zeros(7)}},
+            }
+        ),
+    }
+    for name, change in changes.items():
+        torch.save(damaged(change), resume)
+        result = train(config(tub, tmp_path / f"{name}.pt", resume, epochs=2))
+        error = capsys.readouterr().err
+        assert "starting from epoch 1" in error, name
+        assert losses(result) == losses(whole), name

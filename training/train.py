@@ -179,7 +179,10 @@ def fit(
     after every epoch is saved there and a saved state with the same `resume_key` is
     continued (`training.resume`)."""
     loss_function = nn.MSELoss()
-    resume_file = None if config.resume_file is None else Path(config.resume_file)
+    # CPU only: on another device dropout draws from a generator the file does not hold.
+    resume_file = None
+    if config.resume_file is not None and device.type == "cpu":
+        resume_file = Path(config.resume_file)
     shuffle = getattr(train_loader, "generator", None)
     state = None
     if resume_file is not None:
@@ -426,7 +429,11 @@ def train(config: TrainConfig) -> TrainResult:
         resume_key = {
             "arch": config.arch,
             "kwargs": json.loads(json.dumps(kwargs)),
-            "data": [str(Path(tub).resolve()) for tub in data.index.tub_paths],
+            "data": [summary.sha256 for summary in data.index.summaries],
+            "depth_clip_m": [float(value) for value in config.depth_clip_m],
+            "val_split": config.val_split,
+            "val_block_frames": config.val_block_frames,
+            "device": config.device,
             "train_sequences": len(data.train_starts),
             "val_sequences": len(data.val_starts),
             "seed": config.seed,
