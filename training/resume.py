@@ -20,6 +20,7 @@ file does not hold, so there the file is not used.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -176,7 +177,9 @@ def load_fit_state(
     if not path.is_file():
         return None, None
     try:
-        document = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a hostile file's pickle protocol: its own message
+            warnings.simplefilter("ignore", UserWarning)
+            document = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001 - any unreadable file: start over
         return None, f"{path}: unreadable ({type(error).__name__}); starting from epoch 1"
     if not isinstance(document, dict) or document.get("format") != RESUME_FORMAT:
