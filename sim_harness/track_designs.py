@@ -159,18 +159,12 @@ SWEEPER_CONE_SPACING_M = 1.5
 
 
 def sweeper_document() -> dict[str, Any]:
-    pieces = solve_closure(_SWEEPER)
-    centre = closed_centre_line(_SWEEPER)
-    track = Track(name="sweeper", centre_line=centre, width_m=OPEN_WIDTH_M)
-    document = track.to_document()
-    document["description"] = (
-        "long fast sweeper on open ground: big-radius bends both ways, cones outside each bend"
+    return _open_document(
+        "sweeper",
+        "long fast sweeper on open ground: big-radius bends both ways, cones outside each bend",
+        _SWEEPER,
+        scattered=0,
     )
-    document["cones"] = np.round(
-        bend_cones(track, SWEEPER_CONE_GAP_M, SWEEPER_CONE_SPACING_M), 4
-    ).tolist()
-    document["start_s_m"] = round(straight_midpoint_s(pieces), 3)
-    return document
 
 
 def bend_cones(
@@ -281,20 +275,22 @@ _PADDOCK: list[Piece] = [
 
 
 def _open_document(
-    name: str, description: str, pieces: Sequence[Piece], cone_seed: int
+    name: str,
+    description: str,
+    pieces: Sequence[Piece],
+    cone_seed: int = 0,
+    scattered: int = OPEN_HAIRPIN_CONES,
 ) -> dict[str, Any]:
-    """Open ground (1.4 m road): cones outside every bend and scattered on the grass."""
+    """Open ground (1.4 m road): cones outside every bend and `scattered` more on the grass."""
     from sim_harness.heldout import scattered_cones  # it builds on this module
 
     solved = solve_closure(pieces)
     centre = closed_centre_line(pieces)
     road = Track(name=name, centre_line=centre, width_m=OPEN_WIDTH_M)
-    cones = np.vstack(
-        [
-            bend_cones(road, SWEEPER_CONE_GAP_M, SWEEPER_CONE_SPACING_M),
-            scattered_cones(road, np.random.default_rng(cone_seed), OPEN_HAIRPIN_CONES),
-        ]
-    )
+    parts = [bend_cones(road, SWEEPER_CONE_GAP_M, SWEEPER_CONE_SPACING_M)]
+    if scattered:
+        parts.append(scattered_cones(road, np.random.default_rng(cone_seed), scattered))
+    cones = np.vstack(parts)
     document = road.to_document()
     document["description"] = description
     document["cones"] = np.round(cones, 4).tolist()

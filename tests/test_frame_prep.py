@@ -308,16 +308,21 @@ def test_reclaim_waits_for_a_copy_in_progress_and_a_reset_takes_the_buffers_back
     np.testing.assert_array_equal(ring._storage, before)
 
 
+def camera_preparer_with_a_frame() -> tuple[FramePreparer, FrameRing, np.ndarray]:
+    """A preparer attached as a camera's, its ring, and one RGB frame prepared."""
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    rgb, _ = random_frame()
+    preparer.prepare(rgb, None)
+    return preparer, FrameRing(spec), rgb
+
+
 def test_the_worker_ends_once_idle(monkeypatch: pytest.MonkeyPatch) -> None:
     """After a run the last lent buffers are never taken back: the worker must not live on
     (it holds the pilot's ring); the next lend starts it again."""
     monkeypatch.setattr(frame_prep, "WORKER_IDLE_S", 0.05)
-    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
-    preparer = FramePreparer(spec)
-    preparer.attach(serves_newest=True)
-    ring = FrameRing(spec)
-    rgb, _ = random_frame()
-    preparer.prepare(rgb, None)
+    preparer, ring, rgb = camera_preparer_with_a_frame()
     preparer.lend(ring.next_buffers())
     assert preparer.wait_filled(5.0)
     worker = preparer._worker
@@ -331,12 +336,7 @@ def test_the_worker_ends_once_idle(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_a_copy_that_fails_is_not_taken_for_the_frame() -> None:
-    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
-    preparer = FramePreparer(spec)
-    preparer.attach(serves_newest=True)
-    ring = FrameRing(spec)
-    rgb, _ = random_frame()
-    preparer.prepare(rgb, None)
+    preparer, ring, rgb = camera_preparer_with_a_frame()
     original_copyto = np.copyto
 
     def half_then_fail(destination, source):
