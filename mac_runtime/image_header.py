@@ -46,7 +46,11 @@ def declared_size(data: bytes) -> tuple[int, int] | None:
 def oversize_problem(data: bytes) -> str | None:
     """Why `data` must not be decoded (it declares more than MAX_DECODED_PIXELS), or None.
     An image without a readable header is left to the decoder, which refuses it."""
-    size = declared_size(data)
+    return size_problem(declared_size(data))
+
+
+def size_problem(size: tuple[int, int] | None) -> str | None:
+    """`oversize_problem` for a size `declared_size` already read."""
     if size is not None and size[0] * size[1] > MAX_DECODED_PIXELS:
         return f"declares {size[0]} x {size[1]} pixels, more than {MAX_DECODED_PIXELS:,} decoded"
     return None

@@ -19,6 +19,7 @@ file does not hold, so there the file is not used.
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from torch import nn
 
 from mac_runtime.atomic import atomic_file
 from training.curves import EpochRecord
+from training.train_config import TrainConfig
 
 RESUME_FORMAT = 1
 
@@ -44,6 +46,39 @@ class FitState:
     best_epoch: int = 0
     best_state: dict[str, torch.Tensor] = field(default_factory=dict)
     waited: int = 0
+
+
+def resume_key(
+    config: TrainConfig,
+    kwargs: dict[str, Any],
+    tub_hashes: list[str],
+    sequences: tuple[int, int],
+    optimiser_name: str,
+    learning_rate: float,
+    threads: int,
+) -> dict[str, Any]:
+    """What a saved state must have been trained with to be continued: the network, the
+    data's content and split, the preprocessing and every hyper-parameter (plain types
+    only, as they read back from the file)."""
+    return {
+        "arch": config.arch,
+        "kwargs": json.loads(json.dumps(kwargs)),
+        "data": list(tub_hashes),
+        "depth_clip_m": [float(value) for value in config.depth_clip_m],
+        "val_split": config.val_split,
+        "val_block_frames": config.val_block_frames,
+        "device": config.device,
+        "train_sequences": sequences[0],
+        "val_sequences": sequences[1],
+        "seed": config.seed,
+        "optimiser": optimiser_name,
+        "learning_rate": learning_rate,
+        "batch_size": config.batch_size,
+        "epochs": config.epochs,
+        "patience": config.patience,
+        "min_delta": config.min_delta,
+        "threads": threads,
+    }
 
 
 def save_fit_state(

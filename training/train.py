@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -40,11 +39,12 @@ from tqdm import tqdm
 from mac_runtime.atomic import atomic_path
 from mac_runtime.contract import CHANNEL_SETS, InputSpec, ModelContract
 from mac_runtime.errors import UserError
+from mac_runtime.tub_files import warn_on_stderr
 from training.architectures import arch_info, build_model, model_kwargs
 from training.checkpoint import contract_draft, save_checkpoint
 from training.curves import EpochRecord, write_curves_csv, write_curves_png
 from training.dataset import FrameIndex, FrameStore, WindowDataset, keep_batch, scan_tubs
-from training.resume import FitState, load_fit_state, save_fit_state
+from training.resume import FitState, load_fit_state, resume_key, save_fit_state
 from training.split import Split, temporal_split
 from training.train_config import (
     DEFAULT_LEARNING_RATE,
@@ -188,17 +188,15 @@ def fit(
     if resume_file is not None:
         state, problem = load_fit_state(resume_file, resume_key or {}, model, optimiser, shuffle)
         if problem is not None:
-            print(f"warning: {problem}", file=sys.stderr)
+            warn_on_stderr(f"warning: {problem}")
     if state is None:
         initial = evaluate(model, val_loader, device)
         # As Keras's EarlyStopping/ModelCheckpoint: the best of the trained epochs (the
         # first always counts as an improvement); epoch 0 is only the reference point.
         state = FitState(0, [EpochRecord(0, math.nan, initial, 0.0, 0.0)])
         state.best_state = _copy_state(model)
-    history = state.history
-    best_val, best_epoch, best_state = state.best_val, state.best_epoch, state.best_state
-    waited, stopped_early = state.waited, False
-    if waited >= config.patience and state.epoch:  # it had stopped early already
+    stopped_early = False
+    if state.waited >= config.patience and state.epoch:  # it had stopped early already
         stopped_early = state.epoch < config.epochs
     epochs_bar = tqdm(
         range(state.epoch + 1, config.epochs + 1) if not stopped_early else range(0),
@@ -235,30 +233,27 @@ def fit(
                 f"{config.arch}: training loss became {train_loss} at epoch {epoch}; lower --lr"
             )
         val_loss = evaluate(model, val_loader, device)
-        history.append(
+        state.epoch = epoch
+        state.history.append(
             EpochRecord(epoch, train_loss, val_loss, seconds, count / max(seconds, 1e-9))
         )
-        if val_loss < best_val - config.min_delta:
-            best_val, best_epoch, best_state, waited = val_loss, epoch, _copy_state(model), 0
+        if val_loss < state.best_val - config.min_delta:
+            state.best_val, state.best_epoch = val_loss, epoch
+            state.best_state, state.waited = _copy_state(model), 0
         else:
-            waited += 1
-        epochs_bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", best=best_epoch)
+            state.waited += 1
+        epochs_bar.set_postfix(
+            train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", best=state.best_epoch
+        )
         if resume_file is not None:
-            save_fit_state(
-                resume_file,
-                resume_key or {},
-                FitState(epoch, history, best_val, best_epoch, best_state, waited),
-                model,
-                optimiser,
-                shuffle,
-            )
-        if waited >= config.patience:
+            save_fit_state(resume_file, resume_key or {}, state, model, optimiser, shuffle)
+        if state.waited >= config.patience:
             stopped_early = epoch < config.epochs
             break
     epochs_bar.close()
-    model.load_state_dict(best_state)
+    model.load_state_dict(state.best_state)
     model.eval()
-    return FitOutcome(tuple(history), best_epoch, best_val, stopped_early)
+    return FitOutcome(tuple(state.history), state.best_epoch, state.best_val, stopped_early)
 
 
 @dataclass(frozen=True)
@@ -426,26 +421,16 @@ def train(config: TrainConfig) -> TrainResult:
         model = build_model(config.arch, **kwargs).to(device)
         optimiser = make_optimiser(optimiser_name, model.parameters(), learning_rate)
         train_loader, val_loader = make_loaders(data, config)
-        resume_key = {
-            "arch": config.arch,
-            "kwargs": json.loads(json.dumps(kwargs)),
-            "data": [summary.sha256 for summary in data.index.summaries],
-            "depth_clip_m": [float(value) for value in config.depth_clip_m],
-            "val_split": config.val_split,
-            "val_block_frames": config.val_block_frames,
-            "device": config.device,
-            "train_sequences": len(data.train_starts),
-            "val_sequences": len(data.val_starts),
-            "seed": config.seed,
-            "optimiser": optimiser_name,
-            "learning_rate": learning_rate,
-            "batch_size": config.batch_size,
-            "epochs": config.epochs,
-            "patience": config.patience,
-            "min_delta": config.min_delta,
-            "threads": threads,
-        }
-        outcome = fit(model, optimiser, train_loader, val_loader, device, config, resume_key)
+        key = resume_key(
+            config,
+            kwargs,
+            [summary.sha256 for summary in data.index.summaries],
+            (len(data.train_starts), len(data.val_starts)),
+            optimiser_name,
+            learning_rate,
+            threads,
+        )
+        outcome = fit(model, optimiser, train_loader, val_loader, device, config, key)
 
     training_info = training_metadata(
         config,

@@ -32,7 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from mac_runtime.image_header import declared_size, oversize_problem
+from mac_runtime.image_header import declared_size, size_problem
 from sim_harness.camera import CameraConfig
 from sim_harness.donkeysim.framing import flag, integer, number, text
 from sim_harness.donkeysim.mapping import UNITY_UNITS_PER_METRE
@@ -174,9 +174,10 @@ def _bytes(field: Any, name: str) -> bytes:
 
 def _cv2_decode(data: bytes, flags: int, name: str) -> np.ndarray | None:
     """A PNG or JPEG through OpenCV once its declared size is known to be sane."""
-    if declared_size(data) is None:
+    size = declared_size(data)
+    if size is None:
         return None
-    oversize = oversize_problem(data)
+    oversize = size_problem(size)
     if oversize is not None:
         raise ValueError(f"{name} {oversize}")
     try:
