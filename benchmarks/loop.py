@@ -12,7 +12,10 @@ Per architecture (untrained weights from `mac-export --arch NAME --untrained`, R
   next frame into the pilot's ring: `in place` is the share of pushes that found it there;
   then once more preloaded, the pilot preprocessing on the loop thread), null
   bridge, no telemetry: loop overhead per tick (everything outside the pilot's inference)
-  p50/p99/max against the 0.3 ms goal, and inference time for scale; the same run again
+  p50/p99/max against the 0.3 ms goal, and inference time for scale; `yield us`, the p99
+  wall time of one virtual sleep (it takes no virtual time but hands the GIL to the
+  decoder and preparer threads, and the loop thread may wait to get it back: waiting, which
+  overhead leaves out as in a wall-clock run, where a real sleep covers it); the same run again
   timed in the thread's CPU time (`cpu p99`: what the tick's work costs when other
   processes on a shared machine preempt it, which wall time counts); then 1,000 ticks with
   tub telemetry, since writing the record is part of a real tick;
@@ -158,14 +161,34 @@ class AllocationProbe(Telemetry):
         tracemalloc.reset_peak()
 
 
+class TimedVirtualClock(VirtualClock):
+    """A virtual clock that times its own sleeps: each takes no virtual time, but yields the
+    GIL (`VirtualClock.sleep_until`), and the loop thread may wait for it to come back."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sleeps_ns: list[int] = []
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        started = time.perf_counter_ns()
+        super().sleep_until(deadline_ns)
+        self.sleeps_ns.append(time.perf_counter_ns() - started)
+
+
 def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
-    loop = make_loop(model, tub, VirtualClock(), preload=False)
+    clock = TimedVirtualClock()
+    loop = make_loop(model, tub, clock, preload=False)
     summary = loop.run(ticks=ticks)
     preparer = loop.pilot.preparer
+    sleeps_us = np.array(clock.sleeps_ns, dtype=np.float64) / 1e3
     results: dict[str, Any] = {
         "ticks": ticks,
         "overhead_ms": summary.overhead_ms.to_dict(),
         "infer_ms": summary.infer_ms.to_dict(),
+        "yield_us": {
+            "p50": round(float(np.percentile(sleeps_us, 50)), 1),
+            "p99": round(float(np.percentile(sleeps_us, 99)), 1),
+        },
         "prepared_ahead": round(preparer.taken / max(summary.inferences, 1), 3),
         "in_place": round(preparer.in_place / max(summary.inferences, 1), 3),
     }
@@ -372,12 +395,14 @@ def main() -> int:
     print(
         f"\nlockstep, {args.ticks} ticks per architecture (virtual clock, replay decoding and "
         "preprocessing ahead as in mac-run, 'in place': pushes that found their frame "
-        "already in the ring, null bridge; 'preload p99': frames preloaded, preprocessed "
-        "on the loop thread)"
+        "already in the ring, null bridge; 'yield us': p99 of the wall time one virtual "
+        "sleep took, which overhead leaves out as a car's real sleep would cover it; "
+        "'preload p99': frames preloaded, preprocessed on the loop thread)"
     )
     print(
         f"{'arch':<12} {'infer p50':>9} {'overhead p50':>12} {'p99':>7} {'max':>7} "
-        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'ahead':>5} {'in place':>8} "
+        f"{'p99/goal':>8} {'cpu p99':>7} {'cpu/goal':>8} {'yield us':>8} {'ahead':>5} "
+        f"{'in place':>8} "
         f"{'preload p99':>11} "
         f"{'+tub p99':>8} {'kept B/tick':>11} {'transient kB':>12} {'RSS MB':>7} "
         f"{'1st cmd s':>9}"
@@ -390,6 +415,7 @@ def main() -> int:
             f"{overhead['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
             f"{entry['overhead_cpu_ms']['p99']:>7.4f} "
             f"{entry['overhead_cpu_ms']['p99'] / OVERHEAD_GOAL_MS:>8.2f} "
+            f"{entry['yield_us']['p99']:>8.1f} "
             f"{entry['prepared_ahead']:>5.2f} {entry['in_place']:>8.2f} "
             f"{entry['overhead_preloaded_ms']['p99']:>11.4f} "
             f"{entry['overhead_with_telemetry_ms']['p99']:>8.3f} "

@@ -27,6 +27,13 @@ replay (`attach(serves_newest=False)`). The push first takes the buffers back (`
 waiting for a copy in progress, so the two threads never write the same memory); when
 they hold its very frame the push only advances the ring, otherwise it copies or
 preprocesses as before.
+
+The worker must get the GIL before the next push. It gets it when the loop thread next
+releases it, at the emit's sleep, and the loop thread then waits for the worker to reach
+its copy (which releases the GIL again). So the worker's wake-up runs as little Python as
+possible: the lender picks the frame and hands the job over (`_dispatch`), and the worker
+sleeps on a raw lock, not a condition variable, whose wake-up path is Python code
+(docs/runtime.md gives the measurements).
 """
 
 from __future__ import annotations
@@ -64,14 +71,23 @@ class FramePreparer:
         self.failed = 0  # frames the spec cannot take (the pilot's push says why)
         self.fill_errors = 0  # copies into lent buffers that raised (none counts as held)
         # In place (all under `_condition`): a source with a thread prepares for us; the
-        # buffers lent until the next push; the frame they hold (the array, so its id
-        # stays unique), None while empty or being written; whether the worker writes now.
+        # buffers lent until the next push (and how many lends so far); the frame they
+        # hold (the array, so its id stays unique), None while empty or being written; the
+        # copy handed to the worker and not begun yet; whether the worker writes now.
         self.attached = False
         self.serves_newest = True
         self._lent: tuple[np.ndarray, ...] | None = None
+        self._lends = 0
         self._holding: np.ndarray | None = None
+        self._job: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray], int] | None = None
         self._writing = False
         self._worker: threading.Thread | None = None
+        # The worker sleeps on this raw lock, released once per job (`_signalled` until it
+        # wakes): a lock's wake-up runs no Python, so the worker reaches its copy within a
+        # few bytecodes of getting the GIL, which it gets at the loop's next sleep.
+        self._go = threading.Lock()
+        self._go.acquire()
+        self._signalled = False
 
     def attach(self, serves_newest: bool = True) -> None:
         """A source's thread will prepare frames: buffers lent from now on are filled.
@@ -85,10 +101,11 @@ class FramePreparer:
         """The source stopped (closed, or another took its place): nothing is lent or
         prepared any more until a source attaches again."""
         with self._condition:
+            self._lent = None
+            self._job = None
             while self._writing:
                 self._condition.wait()
             self.attached = False
-            self._lent = None
             self._holding = None
             self._prepared.clear()
             self._condition.notify_all()
@@ -108,7 +125,7 @@ class FramePreparer:
                 self._prepared.popitem(last=False)
             self.prepared += 1
             if self._lent is not None:
-                self._condition.notify_all()
+                self._dispatch()
 
     def take(self, rgb: np.ndarray) -> np.ndarray | None:
         """On the loop thread: the planes prepared from `rgb` itself, or None. Frames
@@ -138,28 +155,29 @@ class FramePreparer:
         with self._condition:
             if not self.attached:
                 return
-            while self._writing:  # still filling buffers lent before
+            while self._writing:  # still filling buffers lent before and never taken back
                 self._condition.wait()
             self._lent = buffers
+            self._lends += 1
             self._holding = None
-            if self._worker is None:
-                self._worker = threading.Thread(
-                    target=self._fill, name="frame preparer", daemon=True
-                )
-                self._worker.start()
-            self._condition.notify_all()
+            self._job = None
+            self._dispatch()
 
     def reclaim(self, rgb: np.ndarray | None) -> bool:
         """On the loop thread, before the pilot writes the lent buffers again (a push, a
-        reset): take them back, waiting for a copy in progress. True when they hold the
-        planes of `rgb` itself, which then counts as taken (as `take` would)."""
+        reset): take them back, waiting for a copy in progress (one the worker has not
+        begun is called off: the push copies as before). True when they hold the planes of
+        `rgb` itself, which then counts as taken (as `take` would)."""
         with self._condition:
             if self._lent is None:
                 return False
+            # No copy is handed out from now on (not even the next one a finishing copy
+            # would hand out), and one not begun is called off.
+            self._lent = None
+            self._job = None
             while self._writing:
                 self._condition.wait()
             hit = rgb is not None and self._holding is rgb
-            self._lent = None
             self._holding = None
             if hit:
                 self._pop_through(rgb)
@@ -171,13 +189,13 @@ class FramePreparer:
         """Wait until the lent buffers hold a frame (tests, benchmarks); False on timeout or
         when nothing is lent."""
         with self._condition:
-            return (
-                self._condition.wait_for(
-                    lambda: self._lent is None or (self._holding is not None and not self._writing),
-                    timeout_s,
-                )
-                and self._lent is not None
-            )
+            return self._condition.wait_for(self._settled, timeout_s) and self._lent is not None
+
+    def _settled(self) -> bool:
+        """Nothing lent, or the lent buffers hold a frame and no copy is due (lock held)."""
+        return self._lent is None or (
+            self._holding is not None and not self._writing and self._job is None
+        )
 
     def _candidate(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The prepared frame the next push most likely takes (lock held)."""
@@ -187,32 +205,43 @@ class FramePreparer:
             return next(reversed(self._prepared.values()))
         return next(iter(self._prepared.values()))
 
-    def _work(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray]] | None:
-        """What the worker should copy now: (lent buffers, prepared entry), or None (lock
-        held)."""
-        if self._lent is None:
-            return None
+    def _dispatch(self) -> None:
+        """Hand the worker the copy the lent buffers need now, if any (lock held): the
+        likely frame, unless they hold it already or a copy is under way (the worker looks
+        again when it ends)."""
+        if self._lent is None or self._writing:
+            return
         entry = self._candidate()
         if entry is None or entry[0] is self._holding:
-            return None
-        return self._lent, entry
+            return
+        self._job = (self._lent, entry, self._lends)
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._fill, name="frame preparer", daemon=True)
+            self._worker.start()
+        if not self._signalled:
+            self._signalled = True
+            self._go.release()
 
     def _fill(self) -> None:
-        """The worker: whenever buffers are lent and the frame for them changes, copy it in."""
+        """The worker: wait for a job, copy it in, look for the next."""
         while True:
+            woken = self._go.acquire(timeout=WORKER_IDLE_S)
             with self._condition:
-                work = self._work()
-                while work is None:
-                    woken = self._condition.wait(WORKER_IDLE_S)
-                    work = self._work()
-                    if work is None and not woken:
-                        # Idle (the run ended, or the camera stalled): end; the next lend
-                        # starts a worker again.
-                        self._worker = None
-                        return
-                buffers, entry = work
+                if not woken:
+                    if self._signalled:  # released just after the timeout: take it
+                        continue
+                    # Idle (the run ended, or the camera stalled): end; the next job starts
+                    # a worker again.
+                    self._worker = None
+                    return
+                self._signalled = False
+                job = self._job
+                self._job = None
+                if job is None or job[0] is not self._lent:  # called off before it began
+                    continue
                 self._holding = None
                 self._writing = True
+            buffers, entry, lend = job
             try:
                 np.copyto(buffers[0], entry[1])
                 for mirror in buffers[1:]:
@@ -222,11 +251,12 @@ class FramePreparer:
                 copied = False
             with self._condition:
                 self._writing = False
-                if copied and self._lent is buffers:
+                if copied and self._lends == lend:  # (a reclaim may be waiting for it)
                     self._holding = entry[0]
                 if not copied:  # half written: not held; the push copies as before
                     self.fill_errors += 1
                     self._worker = None
                 self._condition.notify_all()
-            if not copied:
-                return
+                if not copied:
+                    return
+                self._dispatch()  # a newer frame came while this one was copied

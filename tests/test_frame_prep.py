@@ -308,6 +308,37 @@ def test_reclaim_waits_for_a_copy_in_progress_and_a_reset_takes_the_buffers_back
     np.testing.assert_array_equal(ring._storage, before)
 
 
+def test_a_frame_arriving_while_reclaim_waits_is_not_written_after_it() -> None:
+    """A camera frame comes while the worker copies the one before and the push waits for
+    that copy: the worker must not start on the newer frame once the push has the units."""
+    spec = make_input_spec("NTCHW", 3, "rgbd", 120, 160, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    rgb, depth = random_frame(120, 160)
+    preparer.prepare(rgb, depth)
+    newer = random_frame(120, 160)
+    original_copyto = np.copyto
+
+    def slow_copyto(destination, source):
+        if threading.current_thread().name == "frame preparer":
+            time.sleep(0.05)
+        original_copyto(destination, source)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(np, "copyto", slow_copyto)
+        preparer.lend(ring.next_buffers())
+        time.sleep(0.01)  # the worker is copying `rgb`
+        camera = threading.Timer(0.01, preparer.prepare, newer)
+        camera.start()
+        assert preparer.reclaim(rgb)  # waited for the copy in progress
+        camera.join()
+        before = ring._storage.copy()
+        time.sleep(0.15)
+    np.testing.assert_array_equal(ring._storage, before)
+    np.testing.assert_array_equal(ring._targets[0][0], preprocess_frame(rgb, depth, spec))
+
+
 def camera_preparer_with_a_frame() -> tuple[FramePreparer, FrameRing, np.ndarray]:
     """A preparer attached as a camera's, its ring, and one RGB frame prepared."""
     spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
@@ -333,6 +364,45 @@ def test_the_worker_ends_once_idle(monkeypatch: pytest.MonkeyPatch) -> None:
     preparer.prepare(rgb2, None)
     preparer.lend(ring.next_buffers())
     assert preparer.wait_filled(5.0) and preparer.reclaim(rgb2)
+
+
+class WorkerNotWoken:
+    """The preparer's wake-up lock, with every release swallowed: the worker has been handed
+    a job but has not woken for it yet (the loop thread still holds the GIL)."""
+
+    def __init__(self, real) -> None:
+        self.real = real
+        self.releases = 0
+
+    def release(self) -> None:
+        self.releases += 1
+
+    def acquire(self, timeout: float = -1) -> bool:
+        return self.real.acquire(timeout=timeout)
+
+
+def test_a_copy_the_worker_has_not_begun_is_called_off_not_waited_for() -> None:
+    preparer, ring, rgb = camera_preparer_with_a_frame()
+    asleep = WorkerNotWoken(preparer._go)
+    preparer._go = asleep
+    preparer.lend(ring.next_buffers())
+    assert asleep.releases == 1 and preparer._job is not None
+    started = time.monotonic()
+    assert not preparer.reclaim(rgb)  # the push copies it itself
+    assert time.monotonic() - started < 1.0
+    assert preparer._job is None and preparer.in_place == 0
+    ring.push_prepared(preparer.take(rgb))
+    # The worker wakes late, finds its job called off, and writes nothing.
+    before = ring._storage.copy()
+    preparer._go = asleep.real
+    asleep.real.release()
+    time.sleep(0.05)
+    np.testing.assert_array_equal(ring._storage, before)
+    # The next lend is served as usual.
+    rgb2, _ = random_frame()
+    preparer.prepare(rgb2, None)
+    preparer.lend(ring.next_buffers())
+    assert preparer.wait_filled(5.0) and preparer.reclaim(rgb2) and preparer.in_place == 1
 
 
 def test_a_copy_that_fails_is_not_taken_for_the_frame() -> None:
