@@ -101,11 +101,12 @@ class FramePreparer:
         """The source stopped (closed, or another took its place): nothing is lent or
         prepared any more until a source attaches again."""
         with self._condition:
+            # Nothing is lent or handed out from now on, even while a copy in progress ends.
+            self.attached = False
             self._lent = None
             self._job = None
             while self._writing:
                 self._condition.wait()
-            self.attached = False
             self._holding = None
             self._prepared.clear()
             self._condition.notify_all()
@@ -169,14 +170,16 @@ class FramePreparer:
         begun is called off: the push copies as before). True when they hold the planes of
         `rgb` itself, which then counts as taken (as `take` would)."""
         with self._condition:
-            if self._lent is None:
-                return False
             # No copy is handed out from now on (not even the next one a finishing copy
-            # would hand out), and one not begun is called off.
+            # would hand out), and one not begun is called off. A copy in progress is
+            # waited for even when nothing is lent any more (a detach on another thread).
+            lent = self._lent
             self._lent = None
             self._job = None
             while self._writing:
                 self._condition.wait()
+            if lent is None:
+                return False
             hit = rgb is not None and self._holding is rgb
             self._holding = None
             if hit:
@@ -214,10 +217,14 @@ class FramePreparer:
         entry = self._candidate()
         if entry is None or entry[0] is self._holding:
             return
-        self._job = (self._lent, entry, self._lends)
         if self._worker is None:
-            self._worker = threading.Thread(target=self._fill, name="frame preparer", daemon=True)
-            self._worker.start()
+            worker = threading.Thread(target=self._fill, name="frame preparer", daemon=True)
+            try:
+                worker.start()
+            except RuntimeError:  # no thread to be had: the pushes copy, as without one
+                return
+            self._worker = worker
+        self._job = (self._lent, entry, self._lends)
         if not self._signalled:
             self._signalled = True
             self._go.release()

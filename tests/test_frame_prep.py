@@ -339,6 +339,39 @@ def test_a_frame_arriving_while_reclaim_waits_is_not_written_after_it() -> None:
     np.testing.assert_array_equal(ring._targets[0][0], preprocess_frame(rgb, depth, spec))
 
 
+def test_a_detach_on_the_source_thread_during_a_copy_leaves_nothing_written_or_lent() -> None:
+    """The source closes on its own thread while the worker copies: the loop's push must
+    still wait for that copy before it writes the units, and no lend survives the detach."""
+    spec = make_input_spec("NTCHW", 3, "rgbd", 120, 160, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    copying, pushed = random_frame(120, 160), random_frame(120, 160)
+    preparer.prepare(*copying)
+    original_copyto = np.copyto
+
+    def slow_copyto(destination, source):
+        if threading.current_thread().name == "frame preparer":
+            time.sleep(0.1)
+        original_copyto(destination, source)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(np, "copyto", slow_copyto)
+        preparer.lend(ring.next_buffers())
+        time.sleep(0.02)  # the worker is copying
+        closing = threading.Thread(target=preparer.detach, name="source")
+        closing.start()
+        time.sleep(0.01)  # the detach waits for the copy
+        assert not preparer.reclaim(pushed[0])
+        assert not preparer._writing  # the push's own write comes after the worker's
+        ring.push(*pushed)
+        preparer.lend(ring.next_buffers())  # ignored: detached
+        closing.join()
+        time.sleep(0.15)
+    assert preparer._lent is None and preparer._job is None and not preparer.attached
+    np.testing.assert_array_equal(ring._targets[0][0], preprocess_frame(*pushed, spec))
+
+
 def camera_preparer_with_a_frame() -> tuple[FramePreparer, FrameRing, np.ndarray]:
     """A preparer attached as a camera's, its ring, and one RGB frame prepared."""
     spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
