@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/loop.py [--arch rnn_lstm rnn_gru cnn3d cnn3d_res cnn3d:20]
         [--ticks 10000] [--wall-ticks 2000] [--wall-arch rnn_lstm]
-        [--reference-ticks 400] [--record [--record-ticks 200]] [--work DIR] [--json out.json]
+        [--reference-ticks 400] [--record [--record-ticks 600]] [--work DIR] [--json out.json]
 
 Per architecture (untrained weights from `mac-export --arch NAME --untrained`, RGB-D
 120x160; `NAME:T` for another window length):
@@ -371,7 +371,8 @@ def main() -> int:
     parser.add_argument(
         "--record", action="store_true", help="also: loop overhead with recording on vs off"
     )
-    parser.add_argument("--record-ticks", type=int, default=200)
+    # The p99 of 200 ticks is the second-worst tick: 600 make it the sixth.
+    parser.add_argument("--record-ticks", type=int, default=600)
     parser.add_argument("--work", type=Path, help="folder for models and the tub (kept)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
