@@ -27,7 +27,7 @@ from typing import Any, Protocol
 from experiments.profiles import Profile
 from experiments.progress import StepProgress
 from experiments.report import write_report
-from experiments.steps import Step, StepContext, plan, run_work
+from experiments.steps import EARLIER_SECONDS, Step, StepContext, plan, run_work
 from experiments.summary import write_summary
 from experiments.workspace import Workspace
 from mac_runtime.atomic import write_json_atomic
@@ -76,6 +76,7 @@ class StepRecord:
     skipped: bool  # finished by an earlier run
     summary: dict[str, Any] = field(default_factory=dict)
     cpus: int = 1  # the threads it ran with
+    earlier_seconds: float = 0.0  # of `seconds`, spent by interrupted runs it resumed
 
 
 def default_command(profile: Profile, out: str | Path) -> str:
@@ -195,13 +196,17 @@ class Experiment:
                         True,
                         marker["summary"],
                         int(marker.get("cpus", 1)),
+                        float(marker["summary"].get(EARLIER_SECONDS, 0.0)),
                     )
                 )
         bar = StepProgress(self.profile.name, len(steps), len(steps) - len(pending), self.progress)
 
         def finished(step: Step, summary: dict[str, Any], seconds: float) -> None:
-            self._write_marker(step, summary, seconds)
-            self.records.append(StepRecord(step.name, seconds, False, summary, step.cpus))
+            earlier = float(summary.get(EARLIER_SECONDS, 0.0))
+            self._write_marker(step, summary, seconds + earlier)
+            self.records.append(
+                StepRecord(step.name, seconds + earlier, False, summary, step.cpus, earlier)
+            )
             bar.finished(step.name)
 
         context = StepContext(self.profile, self.out.resolve(), self.progress)

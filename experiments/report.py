@@ -99,7 +99,11 @@ def write_report(experiment: Experiment) -> Path:
     curves = plot_training_curves(experiment, figures / "training_curves.png")
     plot_lap_times(experiment, figures / "lap_times.png")
     total = sum(record.seconds for record in experiment.records)
-    ran = sum(record.seconds for record in experiment.records if not record.skipped)
+    ran = sum(
+        record.seconds - record.earlier_seconds
+        for record in experiment.records
+        if not record.skipped
+    )
     if profile.seeds > 1:
         spread = [seeds_table(experiment)]
     else:

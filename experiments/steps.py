@@ -52,6 +52,11 @@ KINDS = ("record", "expert", "train", "export", "eval")
 EVAL_THREADS = 1
 
 
+# A step summary's field for the time earlier, interrupted runs of the step spent on work
+# it resumed (a training's finished epochs): part of what the step cost, not of this run.
+EARLIER_SECONDS = "earlier_seconds"
+
+
 @dataclass(frozen=True)
 class Step:
     name: str  # unique in a run, e.g. "train:rnn_lstm"; names the marker file
@@ -319,7 +324,10 @@ def train_run(context: StepContext, arch: str, seed: int) -> dict[str, Any]:
         "val_losses": result.val_losses,
         "train_losses": result.train_losses,
         "samples_per_s": round(result.samples_per_s, 2),
-        "train_seconds": round(result.seconds, 2),
+        "train_seconds": round(result.seconds + result.earlier_seconds, 2),
+        # An interrupted training resumed here: the epochs and time its earlier runs spent.
+        "resumed_after_epoch": result.resumed_epochs,
+        EARLIER_SECONDS: round(result.earlier_seconds, 2),
     }
 
 

@@ -183,10 +183,10 @@ def timing_table(experiment: Experiment) -> str:
     lines = ["| Step | Seconds | Threads | This run |", "|---|---|---|---|"]
     totals: dict[str, float] = {}
     for record in experiment.records:
-        lines.append(
-            f"| {record.step} | {record.seconds:.1f} | {record.cpus} | "
-            f"{'skipped (finished earlier)' if record.skipped else 'ran'} |"
-        )
+        this_run = "skipped (finished earlier)" if record.skipped else "ran"
+        if record.earlier_seconds:
+            this_run += f" (resumed: {record.earlier_seconds:.1f} s of it in earlier runs)"
+        lines.append(f"| {record.step} | {record.seconds:.1f} | {record.cpus} | {this_run} |")
         kind = step_kind(record.step)
         totals[kind] = totals.get(kind, 0.0) + record.seconds
     lines += ["", "| Kind | Total seconds |", "|---|---|"]

@@ -17,6 +17,7 @@ from experiments.profiles import PROFILES, Recording
 from experiments.steps import StepContext
 from mac_runtime.contract import read_contract
 from mac_runtime.errors import UserError
+from training import train as train_module
 from training.train_config import TrainConfig
 
 # Two networks, one track, a few hundred frames, 1 epoch, 1 lap: the whole pipeline in
@@ -46,9 +47,14 @@ def test_interrupted_run_resumes_without_redoing_finished_steps(
 
     def counting_train(config: TrainConfig) -> object:
         calls["train"].append(config.arch)
-        if config.arch in interrupt_training_of:
-            raise Interrupted  # as Ctrl-C in the middle of the second network's training
         return real_train(config)
+
+    real_save_state = train_module.save_fit_state
+
+    def save_state_then_stop(path: Path, *args: object) -> None:
+        real_save_state(path, *args)
+        if Path(path).name.split(".")[0] in interrupt_training_of:
+            raise Interrupted  # as Ctrl-C after the second network's first epoch
 
     def counting_evaluate(context: StepContext, track: str, pilot: object, laps: int) -> object:
         calls["eval"].append(getattr(pilot, "name", "expert"))
@@ -56,6 +62,7 @@ def test_interrupted_run_resumes_without_redoing_finished_steps(
 
     monkeypatch.setattr(steps_module, "record_tub", counting_record)
     monkeypatch.setattr(steps_module, "train", counting_train)
+    monkeypatch.setattr(train_module, "save_fit_state", save_state_then_stop)
     monkeypatch.setattr(steps_module, "evaluate", counting_evaluate)
     out = tmp_path / "results"
 
@@ -78,6 +85,12 @@ def test_interrupted_run_resumes_without_redoing_finished_steps(
 
     assert calls["record"] == []  # the tub was not recorded again
     assert calls["train"] == ["cnn3d_res_minus"]  # only the unfinished network trained
+    # Its cost counts the epoch the interrupted run trained, which this one resumed.
+    marker = json.loads((out / "steps" / "train@cnn3d_res_minus.json").read_text())
+    assert marker["summary"]["resumed_after_epoch"] == 1
+    earlier = marker["summary"]["earlier_seconds"]
+    assert 0.0 < earlier <= marker["seconds"]
+    assert marker["summary"]["train_seconds"] >= earlier
     assert len(calls["eval"]) == 1  # expert and rnn_gru evaluations were not rerun
     assert evaluations_before == 2
     assert tub_catalog.stat().st_mtime_ns == recorded_at
@@ -104,6 +117,7 @@ def test_interrupted_run_resumes_without_redoing_finished_steps(
     assert "## Table I" in report and "## Table II" in report
     assert f"{expert['lap_time_mean_s']:.2f} ± {expert['lap_time_std_s']:.2f}" in report
     assert "skipped (finished earlier)" in report
+    assert f"| train:cnn3d_res_minus | {marker['seconds']:.1f} | 1 | ran (resumed: " in report
 
     # A third run finds everything done and runs nothing.
     for kind in calls:

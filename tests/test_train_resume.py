@@ -84,6 +84,10 @@ def test_a_resumed_training_is_the_uninterrupted_one(
     assert resumed.best_epoch == whole.best_epoch
     assert same_weights(resumed.checkpoint, whole.checkpoint)
     assert not resume.exists()  # the checkpoint holds everything now
+    # What the training cost counts the epoch the interrupted call trained.
+    assert whole.resumed_epochs == 0 and whole.earlier_seconds == 0.0
+    assert resumed.resumed_epochs == 1
+    assert resumed.earlier_seconds == resumed.history[1].seconds > 0.0
 
 
 def test_a_resume_file_that_does_not_belong_is_set_aside(

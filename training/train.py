@@ -77,6 +77,12 @@ class TrainResult:
     samples_per_s: float  # mean over the trained epochs
     seconds: float  # the whole call
     training_info: dict[str, Any]
+    resumed_epochs: int = 0  # of the epochs in `history`, those an earlier call trained
+
+    @property
+    def earlier_seconds(self) -> float:
+        """Time the earlier calls spent in the epochs they trained (resumed here)."""
+        return sum(record.seconds for record in self.history[1 : self.resumed_epochs + 1])
 
     @property
     def train_losses(self) -> list[float]:
@@ -163,6 +169,7 @@ class FitOutcome:
     best_epoch: int
     best_val_loss: float
     stopped_early: bool
+    resumed_epochs: int = 0  # epochs trained by an earlier call (restored from the resume file)
 
 
 def fit(
@@ -195,6 +202,7 @@ def fit(
         # first always counts as an improvement); epoch 0 is only the reference point.
         state = FitState(0, [EpochRecord(0, math.nan, initial, 0.0, 0.0)])
         state.best_state = _copy_state(model)
+    resumed_epochs = state.epoch
     stopped_early = False
     if state.waited >= config.patience and state.epoch:  # it had stopped early already
         stopped_early = state.epoch < config.epochs
@@ -253,7 +261,9 @@ def fit(
     epochs_bar.close()
     model.load_state_dict(state.best_state)
     model.eval()
-    return FitOutcome(tuple(state.history), state.best_epoch, state.best_val, stopped_early)
+    return FitOutcome(
+        tuple(state.history), state.best_epoch, state.best_val, stopped_early, resumed_epochs
+    )
 
 
 @dataclass(frozen=True)
@@ -477,6 +487,7 @@ def train(config: TrainConfig) -> TrainResult:
         samples_per_s=_mean_samples_per_s(outcome),
         seconds=time.perf_counter() - began,
         training_info=training_info,
+        resumed_epochs=outcome.resumed_epochs,
     )
 
 
