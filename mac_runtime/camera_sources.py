@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from mac_runtime.background import background_thread
 from mac_runtime.clock import Clock
 from mac_runtime.errors import UserError
 from mac_runtime.frame_prep import FramePreparer
@@ -104,7 +105,7 @@ class LiveSource(FrameSource):
         self._start_device()
         self._device_open = True
         self._stop.clear()
-        self._thread = threading.Thread(target=self._reader, name=f"source {self.url}", daemon=True)
+        self._thread = background_thread(self._reader, f"source {self.url}")
         self._thread.start()
         deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
         while not self._first_frame.wait(0.02):
@@ -246,7 +247,7 @@ class PacedSource(FrameSource):
         self._put(first)
         self._finished = self._stopping = False
         self._start_ns, self._frame, self.exhausted = None, None, False
-        self._thread = threading.Thread(target=self._reader, name=f"source {self.url}", daemon=True)
+        self._thread = background_thread(self._reader, f"source {self.url}")
         self._thread.start()
 
     def _put(self, recorded: Recorded) -> None:

@@ -43,6 +43,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from mac_runtime.background import background_thread
 from mac_runtime.contract import InputSpec
 from mac_runtime.preprocess import preprocess_frame
 
@@ -218,7 +219,7 @@ class FramePreparer:
         if entry is None or entry[0] is self._holding:
             return
         if self._worker is None:
-            worker = threading.Thread(target=self._fill, name="frame preparer", daemon=True)
+            worker = background_thread(self._fill, "frame preparer")
             try:
                 worker.start()
             except RuntimeError:  # no thread to be had: the pushes copy, as without one

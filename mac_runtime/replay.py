@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from mac_runtime.background import background_thread
 from mac_runtime.clock import Clock
 from mac_runtime.errors import UserError
 from mac_runtime.messages import RgbdFrame
@@ -123,9 +124,7 @@ class ReplaySource(FrameSource):
         if not self.preload:
             self._ahead = {0: (first_rgb, first_depth)}
             self._next_position, self._decoding, self._stopping = 0, None, False
-            self._thread = threading.Thread(
-                target=self._decode_ahead, name=f"source {self.url}", daemon=True
-            )
+            self._thread = background_thread(self._decode_ahead, f"source {self.url}")
             self._thread.start()
 
     def _close(self) -> None:

@@ -4,7 +4,8 @@ Both are the loop's settings (`LoopConfig.realtime_priority`, `LoopConfig.cpu_af
 act on the whole process, so they are applied once by whoever starts the loop (mac-run),
 not by the loop itself. Linux keeps both per thread and a new thread inherits its creator's,
 so they are applied to every thread that already exists (numpy's and OpenCV's pools start at
-import) and to the calling thread, whose later threads inherit them.
+import) and to the calling thread, whose later threads inherit them. The threads that work
+beside the loop then drop below it as they start (mac_runtime.background).
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mac_runtime.background import background_thread
 from mac_runtime.controller import ERASE_MAX
 from mac_runtime.tub import TubWriter
 from mac_runtime.tub_files import TubError
@@ -226,7 +227,7 @@ class TickWriter:
 
     def _start(self) -> None:
         if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="tub writer", daemon=True)
+            self._thread = background_thread(self._run, "tub writer")
             self._thread.start()
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
