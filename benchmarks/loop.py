@@ -61,6 +61,7 @@ from mac_runtime.controller import DriveMode, SetMode, SetRecording  # noqa: E40
 from mac_runtime.drive_control import DriveControl  # noqa: E402
 from mac_runtime.governor import SafetyLimits  # noqa: E402
 from mac_runtime.loop import ControlLoop, LoopConfig  # noqa: E402
+from mac_runtime.loop_stats import Percentiles  # noqa: E402
 from mac_runtime.messages import RgbdFrame  # noqa: E402
 from mac_runtime.pilot import load_pilot  # noqa: E402
 from mac_runtime.replay import ReplaySource  # noqa: E402
@@ -180,15 +181,11 @@ def lockstep(model: Path, tub: Path, ticks: int, work: Path) -> dict[str, Any]:
     loop = make_loop(model, tub, clock, preload=False)
     summary = loop.run(ticks=ticks)
     preparer = loop.pilot.preparer
-    sleeps_us = np.array(clock.sleeps_ns, dtype=np.float64) / 1e3
     results: dict[str, Any] = {
         "ticks": ticks,
         "overhead_ms": summary.overhead_ms.to_dict(),
         "infer_ms": summary.infer_ms.to_dict(),
-        "yield_us": {
-            "p50": round(float(np.percentile(sleeps_us, 50)), 1),
-            "p99": round(float(np.percentile(sleeps_us, 99)), 1),
-        },
+        "yield_us": Percentiles.of(np.array(clock.sleeps_ns), 1e3).to_dict(),
         "prepared_ahead": round(preparer.taken / max(summary.inferences, 1), 3),
         "in_place": round(preparer.in_place / max(summary.inferences, 1), 3),
     }

@@ -76,7 +76,11 @@ class StepRecord:
     skipped: bool  # finished by an earlier run
     summary: dict[str, Any] = field(default_factory=dict)
     cpus: int = 1  # the threads it ran with
-    earlier_seconds: float = 0.0  # of `seconds`, spent by interrupted runs it resumed
+
+    @property
+    def earlier_seconds(self) -> float:
+        """Of `seconds`, the time interrupted runs of the step spent on work it resumed."""
+        return float(self.summary.get(EARLIER_SECONDS, 0.0))
 
 
 def default_command(profile: Profile, out: str | Path) -> str:
@@ -196,7 +200,6 @@ class Experiment:
                         True,
                         marker["summary"],
                         int(marker.get("cpus", 1)),
-                        float(marker["summary"].get(EARLIER_SECONDS, 0.0)),
                     )
                 )
         bar = StepProgress(self.profile.name, len(steps), len(steps) - len(pending), self.progress)
@@ -204,9 +207,7 @@ class Experiment:
         def finished(step: Step, summary: dict[str, Any], seconds: float) -> None:
             earlier = float(summary.get(EARLIER_SECONDS, 0.0))
             self._write_marker(step, summary, seconds + earlier)
-            self.records.append(
-                StepRecord(step.name, seconds + earlier, False, summary, step.cpus, earlier)
-            )
+            self.records.append(StepRecord(step.name, seconds + earlier, False, summary, step.cpus))
             bar.finished(step.name)
 
         context = StepContext(self.profile, self.out.resolve(), self.progress)

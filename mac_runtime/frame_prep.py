@@ -72,15 +72,15 @@ class FramePreparer:
         self.failed = 0  # frames the spec cannot take (the pilot's push says why)
         self.fill_errors = 0  # copies into lent buffers that raised (none counts as held)
         # In place (all under `_condition`): a source with a thread prepares for us; the
-        # buffers lent until the next push (and how many lends so far); the frame they
-        # hold (the array, so its id stays unique), None while empty or being written; the
-        # copy handed to the worker and not begun yet; whether the worker writes now.
+        # buffers lent until the next push; the frame they hold (the array, so its id stays
+        # unique), None while empty or being written; the frame handed to the worker and not
+        # begun yet (called off whenever the lent buffers change); whether the worker writes
+        # now.
         self.attached = False
         self.serves_newest = True
         self._lent: tuple[np.ndarray, ...] | None = None
-        self._lends = 0
         self._holding: np.ndarray | None = None
-        self._job: tuple[tuple[np.ndarray, ...], tuple[np.ndarray, np.ndarray], int] | None = None
+        self._job: tuple[np.ndarray, np.ndarray] | None = None  # a prepared entry
         self._writing = False
         self._worker: threading.Thread | None = None
         # The worker sleeps on this raw lock, released once per job (`_signalled` until it
@@ -160,7 +160,6 @@ class FramePreparer:
             while self._writing:  # still filling buffers lent before and never taken back
                 self._condition.wait()
             self._lent = buffers
-            self._lends += 1
             self._holding = None
             self._job = None
             self._dispatch()
@@ -225,7 +224,7 @@ class FramePreparer:
             except RuntimeError:  # no thread to be had: the pushes copy, as without one
                 return
             self._worker = worker
-        self._job = (self._lent, entry, self._lends)
+        self._job = entry
         if not self._signalled:
             self._signalled = True
             self._go.release()
@@ -243,13 +242,12 @@ class FramePreparer:
                     self._worker = None
                     return
                 self._signalled = False
-                job = self._job
+                entry, buffers = self._job, self._lent
                 self._job = None
-                if job is None or job[0] is not self._lent:  # called off before it began
+                if entry is None or buffers is None:  # called off before it began
                     continue
                 self._holding = None
                 self._writing = True
-            buffers, entry, lend = job
             try:
                 np.copyto(buffers[0], entry[1])
                 for mirror in buffers[1:]:
@@ -259,12 +257,12 @@ class FramePreparer:
                 copied = False
             with self._condition:
                 self._writing = False
-                if copied and self._lends == lend:  # (a reclaim may be waiting for it)
-                    self._holding = entry[0]
+                self._condition.notify_all()
                 if not copied:  # half written: not held; the push copies as before
                     self.fill_errors += 1
                     self._worker = None
-                self._condition.notify_all()
-                if not copied:
                     return
+                # Lends, reclaims and detaches wait for a copy in progress, so what it
+                # wrote is what the lent buffers (or those a reclaim waits for) hold.
+                self._holding = entry[0]
                 self._dispatch()  # a newer frame came while this one was copied

@@ -308,6 +308,18 @@ def test_reclaim_waits_for_a_copy_in_progress_and_a_reset_takes_the_buffers_back
     np.testing.assert_array_equal(ring._storage, before)
 
 
+def worker_copies_slowly(patch: pytest.MonkeyPatch, seconds: float) -> None:
+    """Every np.copyto on the preparer's worker takes `seconds` longer (others do not)."""
+    original_copyto = np.copyto
+
+    def slow_copyto(destination, source):
+        if threading.current_thread().name == "frame preparer":
+            time.sleep(seconds)
+        original_copyto(destination, source)
+
+    patch.setattr(np, "copyto", slow_copyto)
+
+
 def test_a_frame_arriving_while_reclaim_waits_is_not_written_after_it() -> None:
     """A camera frame comes while the worker copies the one before and the push waits for
     that copy: the worker must not start on the newer frame once the push has the units."""
@@ -318,15 +330,8 @@ def test_a_frame_arriving_while_reclaim_waits_is_not_written_after_it() -> None:
     rgb, depth = random_frame(120, 160)
     preparer.prepare(rgb, depth)
     newer = random_frame(120, 160)
-    original_copyto = np.copyto
-
-    def slow_copyto(destination, source):
-        if threading.current_thread().name == "frame preparer":
-            time.sleep(0.05)
-        original_copyto(destination, source)
-
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(np, "copyto", slow_copyto)
+        worker_copies_slowly(patch, 0.05)
         preparer.lend(ring.next_buffers())
         time.sleep(0.01)  # the worker is copying `rgb`
         camera = threading.Timer(0.01, preparer.prepare, newer)
@@ -348,15 +353,8 @@ def test_a_detach_on_the_source_thread_during_a_copy_leaves_nothing_written_or_l
     ring = FrameRing(spec)
     copying, pushed = random_frame(120, 160), random_frame(120, 160)
     preparer.prepare(*copying)
-    original_copyto = np.copyto
-
-    def slow_copyto(destination, source):
-        if threading.current_thread().name == "frame preparer":
-            time.sleep(0.1)
-        original_copyto(destination, source)
-
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(np, "copyto", slow_copyto)
+        worker_copies_slowly(patch, 0.1)
         preparer.lend(ring.next_buffers())
         time.sleep(0.02)  # the worker is copying
         closing = threading.Thread(target=preparer.detach, name="source")
