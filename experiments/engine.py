@@ -27,9 +27,9 @@ from typing import Any, Protocol
 from experiments.profiles import Profile
 from experiments.progress import StepProgress
 from experiments.report import write_report
-from experiments.steps import EARLIER_SECONDS, Step, StepContext, plan, run_work
+from experiments.steps import Step, StepContext, plan, run_work
 from experiments.summary import write_summary
-from experiments.workspace import Workspace
+from experiments.workspace import EARLIER_SECONDS, Workspace
 from mac_runtime.atomic import write_json_atomic
 from mac_runtime.contract import CHANNEL_SETS
 from mac_runtime.errors import UserError

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.profiles import Profile
-from experiments.workspace import EXPERT, TrainingRun, Workspace, track_slug
+from experiments.workspace import EARLIER_SECONDS, EXPERT, TrainingRun, Workspace, track_slug
 from export.checkpoint_export import export_checkpoint
 from mac_runtime.atomic import write_json_atomic
 from sim_harness.expert import ExpertPilot
@@ -50,11 +50,6 @@ from training.train import TrainConfig, train
 KINDS = ("record", "expert", "train", "export", "eval")
 # The car runs its pilot on one onnxruntime thread; so does every evaluation.
 EVAL_THREADS = 1
-
-
-# A step summary's field for the time earlier, interrupted runs of the step spent on work
-# it resumed (a training's finished epochs): part of what the step cost, not of this run.
-EARLIER_SECONDS = "earlier_seconds"
 
 
 @dataclass(frozen=True)

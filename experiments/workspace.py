@@ -15,11 +15,15 @@ first seed and `ARCH-seedN` for the others, so a one-seed run has the names it a
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 EXPERT = "expert"
+# A step summary's field for the time earlier, interrupted runs of the step spent on work
+# it resumed (a training's finished epochs): part of what the step cost, not of this run.
+EARLIER_SECONDS = "earlier_seconds"
 
 
 def track_slug(track: str) -> str:
@@ -102,11 +106,34 @@ class Workspace:
 
     def load_marker(self, step: str) -> dict[str, Any] | None:
         """The marker of a finished step, or None (not run, or damaged: it runs again)."""
-        return _read_json(self.marker(step))
+        marker = _read_json(self.marker(step))
+        return marker if marker is not None and _marker_fields_valid(marker) else None
 
     def load_eval(self, name: str, track: str) -> dict[str, Any] | None:
         """The lap metrics of `name` (a training run or the expert) on `track`, or None."""
         return _read_json(self.eval_stem(name, track).with_suffix(".json"))
+
+
+def _seconds(value: Any) -> bool:
+    return (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value >= 0
+    )
+
+
+def _marker_fields_valid(marker: dict[str, Any]) -> bool:
+    """What the report reads from a marker has the right types: the time it cost (of which
+    `earlier_seconds` in interrupted runs), its threads, its summary."""
+    summary = marker.get("summary")
+    cpus = marker.get("cpus", 1)
+    if not isinstance(summary, dict) or not _seconds(marker.get("seconds")):
+        return False
+    if isinstance(cpus, bool) or not isinstance(cpus, int) or cpus < 1:
+        return False
+    earlier = summary.get(EARLIER_SECONDS, 0.0)
+    return _seconds(earlier) and earlier <= marker["seconds"]
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:

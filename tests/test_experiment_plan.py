@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+
+import pytest
 
 from experiments.profiles import PROFILES
 from experiments.steps import Step, critical_path_costs, plan
@@ -39,3 +42,40 @@ def test_the_standard_profile_starts_the_plus_one_layer_network_first(tmp_path: 
     first = sorted(ready, key=lambda step: -costs[step.name])[: len(profile.recordings) * 2]
     assert all(step.name.endswith("_96x128") for step in first)
     assert all(step.cost > 0 for step in steps)
+
+
+GOOD_MARKER = {
+    "format": 1,
+    "step": "train:rnn_gru",
+    "seconds": 120.0,
+    "cpus": 2,
+    "summary": {"earlier_seconds": 60.0},
+}
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"seconds": "120"},
+        {"seconds": -1.0},
+        {"seconds": float("inf")},
+        {"seconds": True},
+        {"cpus": 0},
+        {"cpus": "2"},
+        {"summary": ["not", "a", "dict"]},
+        {"summary": {"earlier_seconds": "60"}},
+        {"summary": {"earlier_seconds": -5.0}},
+        {"summary": {"earlier_seconds": 500.0}},  # more than the whole step cost
+        {"summary": {"earlier_seconds": None}},
+    ],
+)
+def test_a_marker_with_damaged_fields_counts_as_not_run(tmp_path: Path, change: dict) -> None:
+    """The report reads a marker's costs: one with the wrong types runs its step again,
+    as an unreadable one does, instead of failing the report with a traceback."""
+    workspace = Workspace(tmp_path)
+    path = workspace.marker("train:rnn_gru")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(GOOD_MARKER))
+    assert workspace.load_marker("train:rnn_gru") == GOOD_MARKER
+    path.write_text(json.dumps({**GOOD_MARKER, **change}))
+    assert workspace.load_marker("train:rnn_gru") is None
