@@ -1,5 +1,7 @@
-"""Threads that work beside the control loop (a source's decoder or camera reader, the frame
-preparer, the tub writer) run at a lower CPU priority than the loop's own thread.
+"""Threads that work beside the control loop (a source's decoder or camera reader, the tub
+writer) run at a lower CPU priority than the loop's own thread. The frame preparer's worker
+is the exception: the loop waits for its copies, so it runs at the loop's priority
+(mac_runtime.frame_prep).
 
 Why: on a 2-core board these threads and the loop's thread are often runnable at once, and
 with equal priority the kernel's fair scheduler may run a background thread for a whole

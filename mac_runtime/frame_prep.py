@@ -34,6 +34,13 @@ its copy (which releases the GIL again). So the worker's wake-up runs as little 
 possible: the lender picks the frame and hands the job over (`_dispatch`), and the worker
 sleeps on a raw lock, not a condition variable, whose wake-up path is Python code
 (docs/runtime.md gives the measurements).
+
+Unlike the other threads beside the loop (mac_runtime.background), the worker runs at the
+loop thread's own priority: the loop waits for a copy in progress, so a worker at
+background priority, sharing a core with the decoder and the tub writer, kept the loop
+waiting for a whole time slice (2 ms for an 80 µs copy). Only the loop's thread starts it
+(in `lend`), so it inherits that thread's nice value and policy, never the lower
+priority of the source thread whose `prepare` found the buffers lent.
 """
 
 from __future__ import annotations
@@ -43,7 +50,6 @@ from collections import OrderedDict
 
 import numpy as np
 
-from mac_runtime.background import background_thread
 from mac_runtime.contract import InputSpec
 from mac_runtime.preprocess import preprocess_frame
 
@@ -162,6 +168,8 @@ class FramePreparer:
             self._lent = buffers
             self._holding = None
             self._job = None
+            if self._worker is None and not self._start_worker():
+                return  # no thread to be had: the pushes copy, as without one
             self._dispatch()
 
     def reclaim(self, rgb: np.ndarray | None) -> bool:
@@ -208,22 +216,27 @@ class FramePreparer:
             return next(reversed(self._prepared.values()))
         return next(iter(self._prepared.values()))
 
+    def _start_worker(self) -> bool:
+        """On the loop's thread (lock held): start the worker, at that thread's priority
+        (module docstring). False when no thread can be had."""
+        worker = threading.Thread(target=self._fill, name="frame preparer", daemon=True)
+        try:
+            worker.start()
+        except RuntimeError:
+            return False
+        self._worker = worker
+        return True
+
     def _dispatch(self) -> None:
         """Hand the worker the copy the lent buffers need now, if any (lock held): the
         likely frame, unless they hold it already or a copy is under way (the worker looks
-        again when it ends)."""
-        if self._lent is None or self._writing:
+        again when it ends). Without a worker (it ended, idle) the job waits for the next
+        lend, which starts one."""
+        if self._lent is None or self._writing or self._worker is None:
             return
         entry = self._candidate()
         if entry is None or entry[0] is self._holding:
             return
-        if self._worker is None:
-            worker = background_thread(self._fill, "frame preparer")
-            try:
-                worker.start()
-            except RuntimeError:  # no thread to be had: the pushes copy, as without one
-                return
-            self._worker = worker
         self._job = entry
         if not self._signalled:
             self._signalled = True

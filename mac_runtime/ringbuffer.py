@@ -24,6 +24,27 @@ from mac_runtime.contract import InputSpec
 from mac_runtime.preprocess import preprocess_frame
 
 
+def copy_holding_gil(target: np.ndarray, source: np.ndarray) -> None:
+    """`np.copyto(target, source)` for float32 frames, done without releasing the GIL.
+
+    Why: numpy releases the GIL for a copy this large (300 kB), and a background thread
+    (the decoder, the tub writer) that takes it then makes the loop thread wait to get it
+    back; on the 2-core VM such a wait lasted 2-4 ms against a 60 µs copy, in up to 1% of
+    wall-clock ticks, and set the overhead p99 (docs/runtime.md). A memoryview assignment
+    is a plain memcpy under the GIL. Contiguous arrays are copied in one piece, a strided
+    (C, H, W) unit of an NCTHW ring plane by plane; anything else goes to numpy.
+    """
+    if target.shape == source.shape and target.dtype == source.dtype:
+        if target.flags.c_contiguous and source.flags.c_contiguous:
+            memoryview(target).cast("B")[:] = memoryview(source).cast("B")
+            return
+        if target.ndim == 3 and target[0].flags.c_contiguous and source[0].flags.c_contiguous:
+            for target_plane, source_plane in zip(target, source, strict=True):
+                memoryview(target_plane).cast("B")[:] = memoryview(source_plane).cast("B")
+            return
+    np.copyto(target, source)
+
+
 class FrameRing:
     """The last `spec.seq_len` frames of one input, preprocessed as `spec` says."""
 
@@ -101,7 +122,7 @@ class FrameRing:
         """Append a frame already preprocessed as `spec` says ((C, H, W) float32, from
         `mac_runtime.frame_prep`): a copy instead of the preprocessing."""
         primary, copy = self._targets[self._count % self._slots]
-        np.copyto(primary, planes)
+        copy_holding_gil(primary, planes)
         self._commit(primary, copy)
 
     def next_buffers(self) -> tuple[np.ndarray, ...] | None:
@@ -128,14 +149,14 @@ class FrameRing:
         previous, _ = self._targets[slot - 1]  # slot -1 is the last one
         primary, copy = self._targets[slot]
         if self._overlaps_previous[slot]:
-            np.copyto(self._scratch, previous)
+            copy_holding_gil(self._scratch, previous)
             previous = self._scratch
-        np.copyto(primary, previous)
+        copy_holding_gil(primary, previous)
         self._commit(primary, copy)
 
     def _commit(self, primary: np.ndarray, copy: np.ndarray | None) -> None:
         if copy is not None:
-            np.copyto(copy, primary)
+            copy_holding_gil(copy, primary)
         self._advance()
 
     def _advance(self) -> None:

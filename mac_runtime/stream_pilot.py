@@ -50,6 +50,7 @@ from mac_runtime.errors import UserError
 from mac_runtime.messages import RgbdFrame
 from mac_runtime.pilot import WARMUP_RUNS, ContractPilot, _dims_match, _shape_text
 from mac_runtime.preprocess import preprocess_frame
+from mac_runtime.ringbuffer import copy_holding_gil
 
 DEFAULT_MAX_SEQUENCE_STEP = 1
 
@@ -209,7 +210,7 @@ class StreamPilot(ContractPilot):
         if planes is None:
             preprocess_frame(frame.rgb, frame.depth, self.contract.input, out=self._frame)
         else:
-            np.copyto(self._frame, planes)
+            copy_holding_gil(self._frame, planes)
         self._last_frame = frame
         self._last_sequence = frame.sequence
         if self.pad_with_first_frame and self._pushed == 0:

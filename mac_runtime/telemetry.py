@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -152,7 +153,10 @@ def _tub_keys(frames: bool, depth: bool) -> dict[str, str]:
     return keys
 
 
-def _with_frame(values: dict[str, Any], frame: RgbdFrame | None, depth: bool) -> dict[str, Any]:
+def _tub_values(record: TickRecord, frame: RgbdFrame | None, depth: bool) -> dict[str, Any]:
+    """The tub record of a tick, with the frame's images when `frame` is given (built on
+    the tub writer's thread)."""
+    values = record.to_tub_record()
     if frame is not None:
         values[IMAGE_KEY] = frame.rgb
         if depth and frame.depth is not None:
@@ -195,10 +199,15 @@ class _TubTarget(Telemetry):
         return self._writer.failure
 
     def _submit(self, record: TickRecord, frame: RgbdFrame | None) -> None:
-        values = record.to_tub_record()
-        if self.frames:
-            _with_frame(values, frame, self.depth)
-        if self.sink.submit(values) is not None:
+        # The loop's thread only counts the frames; the writer builds the keys.
+        frame = frame if self.frames else None
+        frames = 0
+        if frame is not None:
+            frames = 1 + (self.depth and frame.depth is not None)
+        if (
+            self.sink.submit_later(partial(_tub_values, record, frame, self.depth), frames)
+            is not None
+        ):
             self.written += 1
 
     def close(self) -> None:

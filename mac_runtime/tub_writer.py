@@ -5,7 +5,15 @@ encoding, the disk or a flush.
 The loop calls `TubSink.submit(values)` once per tick per tub; it returns at once. Values
 are the record's keys; image keys (`cam/image_array`, `cam/depth_array`) hold the frame's
 numpy arrays, which the writer thread encodes (sources hand out a new array per frame and
-never write into one they have handed out).
+never write into one they have handed out). `TubSink.submit_later(make_values, frames)`
+does the same with the dictionary built on the writer thread too: the loop's telemetry
+hands over its typed tick record, and building the record's keys off the control thread
+takes that cost off the tick.
+
+Hand-over: the loop appends to a deque and does not wake the writer; the writer looks
+every `POLL_S` (less than a 20 Hz period) and writes what has come. Waking a sleeping
+thread is a system call, on a VM an inter-processor interrupt, and cost the tick about as
+much as building the record (docs/runtime.md).
 
 Queue policy (`queue_ticks`, default 40 = 2 s at 20 Hz; `[telemetry] queue_ticks`):
 
@@ -39,9 +47,9 @@ up to its last complete record (`mac_runtime.tub`).
 from __future__ import annotations
 
 import collections
-import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +62,9 @@ DEFAULT_QUEUE_TICKS = 40  # 2 s at DonkeyCar's 20 Hz
 FRAME_TYPES = ("image_array", "depth_array")
 CLOSE_TIMEOUT_S = 60.0  # draining a full queue of frames on a slow SD card
 WAIT_STEP_S = 0.0005  # with wait_when_full: how often a full queue is looked at again
+POLL_S = 0.02  # how often the writer looks for records: within one 20 Hz period
+
+Values = dict[str, Any]
 
 
 class TubWriteFailed(Exception):
@@ -85,10 +96,20 @@ class TubSink:
         )
         self._session_fresh = True  # the writer's first session has no records yet
 
-    def submit(self, values: dict[str, Any], timestamp_ms: int | None = None) -> int | None:
+    def submit(self, values: Values, timestamp_ms: int | None = None) -> int | None:
         """Queue one record; never blocks. Returns its `_index`, or None when it was dropped
         (its index is skipped)."""
-        return self.owner._submit(self, values, timestamp_ms)
+        frames = sum(1 for key in self.frame_keys if values.get(key) is not None)
+        return self.owner._submit(self, values, frames, timestamp_ms)
+
+    def submit_later(
+        self, make_values: Callable[[], Values], frames: int, timestamp_ms: int | None = None
+    ) -> int | None:
+        """As `submit`, with the record's values built by `make_values()` on the writer
+        thread; `frames`: how many of this tub's frame keys they will hold (for the queue
+        policy, decided now). `make_values` must only read what does not change (a frozen
+        record, the frame's arrays)."""
+        return self.owner._submit(self, make_values, frames, timestamp_ms)
 
     def new_session(self) -> None:
         """Records from now on carry a new `_session_id` (a start of recording). The tub's
@@ -125,7 +146,10 @@ class TickWriter:
         self.dropped_records = 0
         self._submitted = 0  # records queued (loop thread)
         self._completed = 0  # records done (writer thread)
-        self._queue: queue.SimpleQueue[tuple[str, TubSink, Any] | None] = queue.SimpleQueue()
+        # The loop appends, the writer pops (deque operations are atomic); `_closing` ends
+        # the writer's wait when the run ends.
+        self._queue: collections.deque[tuple[str, TubSink, Any]] = collections.deque()
+        self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._failure: str | None = None
         self._closed = False
@@ -171,14 +195,17 @@ class TickWriter:
 
     # --- the loop's side ------------------------------------------------------------------
     def _submit(
-        self, sink: TubSink, values: dict[str, Any], timestamp_ms: int | None
+        self,
+        sink: TubSink,
+        values: Values | Callable[[], Values],
+        frames: int,
+        timestamp_ms: int | None,
     ) -> int | None:
         if self._closed:
             raise RuntimeError("submit after close()")
         index = sink.next_index
         sink.next_index += 1
         stamp = int(time.time() * 1000) if timestamp_ms is None else timestamp_ms
-        frames = sum(1 for key in sink.frame_keys if values.get(key) is not None)
         if sink.frames_required and frames < len(sink.frame_keys):
             return None  # no sample without its image: a gap, not a drop (nothing was lost)
         if self._failure is not None:
@@ -186,7 +213,7 @@ class TickWriter:
             self.dropped_frames += frames
             return None
         if self.queue_ticks == 0:
-            self._write_record(sink, index, values, stamp)
+            self._write_record(sink, index, values, True, stamp)
             return None if self._failure is not None else self._accepted(sink, index)
         pending = self.pending
         if self.wait_when_full:
@@ -198,16 +225,17 @@ class TickWriter:
             self.dropped_records += 1
             self.dropped_frames += frames
             return None
+        with_frames = True
         if frames and pending >= max(1, self.capacity // 2):
             if sink.frames_required:
                 self.dropped_records += 1
                 self.dropped_frames += frames
                 return None
-            values = {key: value for key, value in values.items() if key not in sink.frame_keys}
+            with_frames = False  # the writer leaves them out
             self.dropped_frames += frames
         self._start()
         self._submitted += 1
-        self._queue.put(("record", sink, (index, values, stamp)))
+        self._queue.append(("record", sink, (index, values, with_frames, stamp)))
         return self._accepted(sink, index)
 
     @staticmethod
@@ -223,7 +251,7 @@ class TickWriter:
             self._run_control(sink, operation, argument)
             return
         self._start()
-        self._queue.put((operation, sink, argument))
+        self._queue.append((operation, sink, argument))
 
     def _start(self) -> None:
         if self._thread is None:
@@ -237,7 +265,7 @@ class TickWriter:
             return
         self._closed = True
         if self._thread is not None:
-            self._queue.put(None)
+            self._closing.set()
             self._thread.join(timeout_s)
             if self._thread.is_alive() and self._failure is None:
                 self._failure = (
@@ -256,22 +284,35 @@ class TickWriter:
     # --- the writer thread ----------------------------------------------------------------
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
-            if item is None:
+            # Read before draining: what close() found queued is all written.
+            closing = self._closing.is_set()
+            while self._queue:
+                operation, sink, argument = self._queue.popleft()
+                if operation == "record":
+                    if self._failure is None:
+                        index, values, with_frames, stamp = argument
+                        self._write_record(sink, index, values, with_frames, stamp)
+                    self._completed += 1
+                elif self._failure is None:
+                    self._run_control(sink, operation, argument)
+            if closing:
                 return
-            operation, sink, argument = item
-            if operation == "record":
-                if self._failure is None:
-                    index, values, stamp = argument
-                    self._write_record(sink, index, values, stamp)
-                self._completed += 1
-            elif self._failure is None:
-                self._run_control(sink, operation, argument)
+            self._closing.wait(POLL_S)
 
-    def _write_record(self, sink: TubSink, index: int, values: dict[str, Any], stamp: int) -> None:
+    def _write_record(
+        self,
+        sink: TubSink,
+        index: int,
+        values: Values | Callable[[], Values],
+        with_frames: bool,
+        stamp: int,
+    ) -> None:
         def write() -> None:
+            record = values() if callable(values) else values
+            if not with_frames:
+                record = {key: value for key, value in record.items() if key not in sink.frame_keys}
             self._fill_gap(sink, index)
-            sink.writer.write(values, timestamp_ms=stamp)
+            sink.writer.write(record, timestamp_ms=stamp)
 
         self._guard(sink, index, write)
 

@@ -1,5 +1,5 @@
 """Threads beside the loop run at a lower CPU priority than the loop's own thread
-(`mac_runtime.background`)."""
+(`mac_runtime.background`), except the frame preparer's worker, which the loop waits for."""
 
 from __future__ import annotations
 
@@ -8,12 +8,16 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from mac_runtime import background
+from mac_runtime import background, frame_prep
 from mac_runtime.background import BACKGROUND_NICE_STEP, NICE_MAX, background_thread
 from mac_runtime.clock import VirtualClock
+from mac_runtime.contract import make_input_spec
+from mac_runtime.frame_prep import FramePreparer
 from mac_runtime.replay import ReplaySource
+from mac_runtime.ringbuffer import FrameRing
 from tests.runtime_fixtures import write_replay_tub
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice")
@@ -80,3 +84,37 @@ def test_a_replay_decodes_at_background_priority(tmp_path: Path) -> None:
         )
     finally:
         source.close()
+
+
+@linux_only
+def test_the_frame_preparer_runs_at_the_loop_threads_priority(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The loop waits for a copy in progress, so the preparer's worker must not run below it:
+    only the loop's thread (its `lend`) starts the worker, never a background source thread
+    that prepares a frame while the buffers are lent."""
+    monkeypatch.setattr(frame_prep, "WORKER_IDLE_S", 0.05)
+    spec = make_input_spec("NTCHW", 3, "rgb", 12, 16, "frames")
+    preparer = FramePreparer(spec)
+    preparer.attach(serves_newest=True)
+    ring = FrameRing(spec)
+    # Lent with nothing prepared yet: the worker starts, finds no job and ends.
+    preparer.lend(ring.next_buffers())
+    first = preparer._worker
+    assert first is not None
+    first.join(timeout=5.0)
+    assert preparer._worker is None
+    # A frame prepared on a background thread finds the buffers lent and no worker.
+    rgb = np.random.default_rng(3).integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    source = background_thread(lambda: preparer.prepare(rgb, None), "source")
+    source.start()
+    source.join(timeout=5.0)
+    assert preparer.prepared == 1 and preparer._worker is None
+    # The loop's next lend starts the worker at the loop thread's own priority, and it
+    # writes the frame.
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    preparer.lend(ring.next_buffers())
+    worker = preparer._worker
+    assert worker is not None and worker.native_id is not None
+    assert os.getpriority(os.PRIO_PROCESS, worker.native_id) == mine
+    assert preparer.wait_filled(5.0) and preparer.reclaim(rgb)

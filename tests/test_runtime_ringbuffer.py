@@ -3,6 +3,9 @@ contiguous view, with nothing allocated per push."""
 
 from __future__ import annotations
 
+import sys
+import threading
+import time
 import tracemalloc
 from collections import deque
 
@@ -11,7 +14,7 @@ import pytest
 
 from mac_runtime.contract import make_input_spec
 from mac_runtime.preprocess import preprocess_frame, window_to_layout
-from mac_runtime.ringbuffer import FrameRing
+from mac_runtime.ringbuffer import FrameRing, copy_holding_gil
 
 
 def random_frame(rng: np.random.Generator, height: int = 6, width: int = 8):
@@ -106,3 +109,57 @@ def test_push_again_before_any_frame_is_an_error() -> None:
     ring = FrameRing(make_input_spec("NTCHW", 2, "rgb", 4, 4))
     with pytest.raises(RuntimeError):
         ring.push_again()
+
+
+def test_copy_holding_gil_copies_whole_frames_strided_units_and_the_rest() -> None:
+    rng = np.random.default_rng(5)
+    storage = np.zeros((5, 4, 6, 8), np.float32)  # an NCTHW ring: channel planes T apart
+    unit = storage[1:5:2, 0]  # a strided (C, H, W) unit, each plane contiguous
+    planes = rng.random((2, 6, 8), dtype=np.float32)
+    copy_holding_gil(unit, planes)
+    np.testing.assert_array_equal(storage[1, 0], planes[0])
+    np.testing.assert_array_equal(storage[3, 0], planes[1])
+    assert not storage[2].any() and not storage[0].any()  # nothing between the planes
+    whole = np.zeros((4, 6, 8), np.float32)
+    copy_holding_gil(whole, storage[:, 0, :, :][:4])  # a contiguous target, strided source
+    np.testing.assert_array_equal(whole, storage[:4, 0])
+    contiguous = rng.random((4, 6, 8), dtype=np.float32)
+    copy_holding_gil(whole, contiguous)
+    np.testing.assert_array_equal(whole, contiguous)
+    copy_holding_gil(whole, contiguous.astype(np.float64))  # another dtype: numpy casts
+    np.testing.assert_array_equal(whole, contiguous)
+    column = np.zeros((6, 8), np.float32)[:, ::2]  # neither: numpy
+    copy_holding_gil(column, np.ones((6, 4), np.float32))
+    assert column.all()
+
+
+def test_copy_holding_gil_keeps_other_threads_out_while_it_copies() -> None:
+    """The loop thread's copy must not hand the GIL to a background thread (np.copyto of
+    this size does: the premise is checked too)."""
+    source = np.ones(16 * 1024 * 1024, np.float32)  # 64 MB: milliseconds to copy
+    target = np.empty_like(source)
+    counter = [0]
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            counter[0] += 1
+
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(10.0)  # this thread keeps the GIL unless it releases it
+    thread = threading.Thread(target=spin, daemon=True)
+    try:
+        thread.start()
+        time.sleep(0.05)  # the spinner runs while this thread sleeps
+        advanced = []
+        for copy in (np.copyto, copy_holding_gil):
+            before = counter[0]
+            copy(target, source)
+            advanced.append(counter[0] - before)
+    finally:
+        stop.set()
+        sys.setswitchinterval(previous)
+        thread.join(timeout=5.0)
+    assert advanced[0] > 0  # numpy let the spinner run during its copy
+    assert advanced[1] == 0
+    np.testing.assert_array_equal(target, source)

@@ -38,14 +38,42 @@ def _wait_until(condition, timeout_s: float = 20.0) -> None:
         time.sleep(0.005)
 
 
-def test_queued_records_arrive_in_order_with_their_frames(tmp_path: Path) -> None:
+class Submitter:
+    """`sink.submit(values)`, or (`later`) `sink.submit_later(make_values, frames)` as the
+    loop's telemetry does it, noting the threads that built the values."""
+
+    def __init__(self, sink, later: bool) -> None:
+        self.sink = sink
+        self.later = later
+        self.built_on: set[int] = set()
+
+    def __call__(self, values: dict, timestamp_ms: int | None = None):
+        if not self.later:
+            return self.sink.submit(values, timestamp_ms=timestamp_ms)
+
+        def make_values() -> dict:
+            self.built_on.add(threading.get_ident())
+            return dict(values)
+
+        frames = sum(1 for key in self.sink.frame_keys if values.get(key) is not None)
+        return self.sink.submit_later(make_values, frames, timestamp_ms=timestamp_ms)
+
+    def check_built_off_this_thread(self) -> None:
+        if self.later:
+            assert self.built_on and threading.get_ident() not in self.built_on
+
+
+@pytest.mark.parametrize("later", [False, True], ids=["values", "built-later"])
+def test_queued_records_arrive_in_order_with_their_frames(tmp_path: Path, later: bool) -> None:
     writer = TickWriter(queue_ticks=40)
     sink = writer.add(tmp_path, INPUTS, TYPES)
+    submit = Submitter(sink, later)
     indexes = []
     for tick in range(10):
-        indexes.append(sink.submit(_values(tick), timestamp_ms=1000 + tick))
+        indexes.append(submit(_values(tick), timestamp_ms=1000 + tick))
         _wait_until(lambda: writer.pending == 0)  # never more than one waiting: nothing dropped
     writer.close()
+    submit.check_built_off_this_thread()
     assert indexes == list(range(10))
     assert (writer.dropped_frames, writer.dropped_records, writer.failure) == (0, 0, None)
     reader = TubReader(tmp_path)
@@ -74,19 +102,24 @@ def _release(fifo: Path) -> None:
     thread.join(20.0)
 
 
-def test_a_stalled_disk_drops_frames_first_then_records_leaving_a_gap(tmp_path: Path) -> None:
+@pytest.mark.parametrize("later", [False, True], ids=["values", "built-later"])
+def test_a_stalled_disk_drops_frames_first_then_records_leaving_a_gap(
+    tmp_path: Path, later: bool
+) -> None:
     fifo = _stall_first_image(tmp_path)
     writer = TickWriter(queue_ticks=4)  # frames while fewer than 2 wait; records while < 4
     sink = writer.add(tmp_path, INPUTS, TYPES)
-    results = [sink.submit(_values(tick)) for tick in range(6)]
+    submit = Submitter(sink, later)
+    results = [submit(_values(tick)) for tick in range(6)]
     assert results == [0, 1, 2, 3, None, None]
     assert writer.dropped_frames == 4  # ticks 2, 3 lost their frame; 4, 5 lost everything
     assert writer.dropped_records == 2
     _release(fifo)
     _wait_until(lambda: writer.pending == 0)
-    assert sink.submit(_values(6)) == 6  # the queue has room again: frames go along
+    assert submit(_values(6)) == 6  # the queue has room again: frames go along
     writer.close()
     assert writer.failure is None
+    submit.check_built_off_this_thread()
     reader = TubReader(tmp_path)
     live = {r["_index"]: r for r in reader.records()}
     assert sorted(live) == [0, 1, 2, 3, 6]
@@ -294,3 +327,19 @@ def test_lockstep_writer_waits_for_room_instead_of_dropping(tmp_path: Path) -> N
     assert (writer.dropped_frames, writer.dropped_records) == (0, 0)
     records = list(TubReader(tmp_path).records())
     assert all(IMAGE_KEY in record for record in records[1:])  # frames kept too
+
+
+def test_values_that_cannot_be_built_stop_the_writer_in_one_line(tmp_path: Path) -> None:
+    writer = TickWriter(queue_ticks=40)
+    sink = writer.add(tmp_path, INPUTS, TYPES)
+    assert sink.submit(_values(0)) == 0
+
+    def broken() -> dict:
+        raise ValueError("no such key")
+
+    assert sink.submit_later(broken, frames=1) == 1
+    _wait_until(lambda: writer.failure is not None)
+    writer.close()
+    assert "writing record 1 failed (no such key)" in writer.failure
+    assert "\n" not in writer.failure
+    assert [r["_index"] for r in TubReader(tmp_path).records()] == [0]  # what came before
