@@ -102,18 +102,24 @@ def press(web, keys: str) -> None:
 
 
 def check_lost_after_close(records: list[dict]) -> None:
-    """The tick records after the page closed: no tick with the human driving later than
-    250 ms after the last one, and neutral with reason controller_lost from then on."""
+    """The tick records after the page closed: neutral from the last tick the human drove
+    on, and reason controller_lost within 250 ms of it and from then on. Before that, the
+    page may still have let go of its sticks as it lost focus (its last message, neutral):
+    those ticks are `ok` with the human's input at zero."""
     driving = [i for i, record in enumerate(records) if record["user/throttle"] > 0]
     assert driving, "the page never drove"
     last = driving[-1]
     after = [record for record in records[last + 1 :] if record["safety/reason"] != "shutdown"]
-    assert after and after[0]["safety/reason"] == "controller_lost"
-    assert all(
-        record["safety/reason"] == "controller_lost" and record["command/throttle"] == 0.0
-        for record in after
+    assert after and all(record["command/throttle"] == 0.0 for record in after)
+    lost = next(
+        (i for i, record in enumerate(after) if record["safety/reason"] == "controller_lost"),
+        None,
     )
-    gap_ns = after[0]["loop/deadline_ns"] - records[last]["loop/deadline_ns"]
+    assert lost is not None, "the closed page was never reported lost"
+    assert all(record["safety/reason"] == "controller_lost" for record in after[lost:])
+    let_go = [(r["safety/reason"], r["user/angle"], r["user/throttle"]) for r in after[:lost]]
+    assert all(row == ("ok", 0, 0) for row in let_go), let_go
+    gap_ns = after[lost]["loop/deadline_ns"] - records[last]["loop/deadline_ns"]
     assert gap_ns <= LOST_WITHIN_NS, f"neutral {gap_ns / 1e6:.0f} ms after the last live tick"
 
 
