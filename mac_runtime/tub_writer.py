@@ -100,7 +100,7 @@ class TubSink:
         """Queue one record; never blocks. Returns its `_index`, or None when it was dropped
         (its index is skipped)."""
         frames = sum(1 for key in self.frame_keys if values.get(key) is not None)
-        return self.owner._submit(self, values, frames, timestamp_ms)
+        return self.owner._submit(self, lambda: values, frames, timestamp_ms)
 
     def submit_later(
         self, make_values: Callable[[], Values], frames: int, timestamp_ms: int | None = None
@@ -197,7 +197,7 @@ class TickWriter:
     def _submit(
         self,
         sink: TubSink,
-        values: Values | Callable[[], Values],
+        make_values: Callable[[], Values],
         frames: int,
         timestamp_ms: int | None,
     ) -> int | None:
@@ -213,7 +213,7 @@ class TickWriter:
             self.dropped_frames += frames
             return None
         if self.queue_ticks == 0:
-            self._write_record(sink, index, values, True, stamp)
+            self._write_record(sink, index, make_values, True, stamp)
             return None if self._failure is not None else self._accepted(sink, index)
         pending = self.pending
         if self.wait_when_full:
@@ -235,7 +235,7 @@ class TickWriter:
             self.dropped_frames += frames
         self._start()
         self._submitted += 1
-        self._queue.append(("record", sink, (index, values, with_frames, stamp)))
+        self._queue.append(("record", sink, (index, make_values, with_frames, stamp)))
         return self._accepted(sink, index)
 
     @staticmethod
@@ -290,8 +290,8 @@ class TickWriter:
                 operation, sink, argument = self._queue.popleft()
                 if operation == "record":
                     if self._failure is None:
-                        index, values, with_frames, stamp = argument
-                        self._write_record(sink, index, values, with_frames, stamp)
+                        index, make_values, with_frames, stamp = argument
+                        self._write_record(sink, index, make_values, with_frames, stamp)
                     self._completed += 1
                 elif self._failure is None:
                     self._run_control(sink, operation, argument)
@@ -303,12 +303,12 @@ class TickWriter:
         self,
         sink: TubSink,
         index: int,
-        values: Values | Callable[[], Values],
+        make_values: Callable[[], Values],
         with_frames: bool,
         stamp: int,
     ) -> None:
         def write() -> None:
-            record = values() if callable(values) else values
+            record = make_values()
             if not with_frames:
                 record = {key: value for key, value in record.items() if key not in sink.frame_keys}
             self._fill_gap(sink, index)
